@@ -1,0 +1,37 @@
+"""chdlite: the library behind the CHD reproduction book.
+
+    import chdlite
+    cfg = chdlite.configs.get("diffuser-umaze", budget="default")
+    planner = chdlite.train(cfg)                 # trains, or loads the cached result
+    plan = planner.plan(obs, goal_xy, seed=0)    # Plan(states [H, 4], actions [H, 2], subgoals)
+    scores = chdlite.evaluate(planner, "chdlite/PymunkMaze-UMaze-v0", episodes=50, seed=0)
+
+Importing the package registers the Gymnasium ids ``chdlite/PymunkMaze-{UMaze,Medium,Large}-v0``.
+"""
+from chdlite import configs, envs  # noqa: F401  (envs registers the Gymnasium ids)
+from chdlite.evaluation import evaluate  # noqa: F401
+from chdlite.planners.base import Plan, Planner  # noqa: F401
+
+__version__ = "0.1.0"
+
+_TRAINERS = {}
+
+
+def _trainer(kind: str):
+    if not _TRAINERS:
+        from chdlite.planners import diffuser, jdm
+        _TRAINERS.update(diffuser=diffuser.train, jdm=jdm.train)
+    if kind not in _TRAINERS:
+        raise ValueError(f"no planner of kind {kind!r}; known kinds: {sorted(_TRAINERS)}")
+    return _TRAINERS[kind]
+
+
+def register_trainer(kind: str, train_fn):
+    """Let a planner module add its ``train(cfg, retrain=False, progress=True)`` to :func:`train`."""
+    _trainer("diffuser")  # fill the built-ins first
+    _TRAINERS[kind] = train_fn
+
+
+def train(cfg, retrain: bool = False, progress: bool = True):
+    """Train the planner a config describes, or load the cached model of the same config."""
+    return _trainer(cfg.kind)(cfg, retrain=retrain, progress=progress)

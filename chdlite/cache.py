@@ -1,0 +1,71 @@
+"""Where chdlite keeps generated data and measured references, and how it names them."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def cache_dir() -> Path:
+    """The cache folder (created if missing).
+
+    ``$CHDLITE_CACHE`` if set; else ``<repo root>/.cache`` when the package sits in a source
+    checkout (a ``pyproject.toml`` beside the ``chdlite`` folder); else ``~/.cache/chdlite``.
+    """
+    env = os.environ.get("CHDLITE_CACHE")
+    if env is not None:
+        if not env.strip():
+            raise ValueError("CHDLITE_CACHE is set but empty; unset it or give a folder path")
+        path = Path(env).expanduser()
+    else:
+        root = Path(__file__).resolve().parent.parent
+        path = root / ".cache" if (root / "pyproject.toml").is_file() else Path.home() / ".cache" / "chdlite"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"cannot create the chdlite cache folder {path}: {e}") from e
+    return path
+
+
+def _canonical(obj):
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {"__dataclass__": type(obj).__name__,
+                **{f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)}}
+    if isinstance(obj, dict):
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise TypeError(f"config_hash needs string keys, got key {k!r} ({type(k).__name__})")
+            out[k] = _canonical(v)
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [_canonical(v) for v in obj.tolist()]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        if not math.isfinite(f):
+            raise TypeError(f"config_hash cannot hash the non-finite float {f}")
+        # Equal values must hash alike whether given as 1 or 1.0.
+        return int(f) if f.is_integer() else f
+    if obj is None or isinstance(obj, str):
+        return obj
+    raise TypeError(f"config_hash cannot hash a {type(obj).__name__} ({obj!r}); use dataclasses, "
+                    f"dicts, lists, numbers, strings or None")
+
+
+def config_hash(obj) -> str:
+    """First 16 hex characters of the sha256 of a canonical JSON of a dataclass or dict."""
+    if not (isinstance(obj, dict) or (dataclasses.is_dataclass(obj) and not isinstance(obj, type))):
+        raise TypeError(f"config_hash expects a dataclass instance or a dict, got {type(obj).__name__}")
+    text = json.dumps(_canonical(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]

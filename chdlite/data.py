@@ -1,0 +1,429 @@
+"""Maze2D-style demonstrations: generation, a checked file format, a cache, normalisation and
+training windows.
+
+The recipe is D4RL's: one continuous stream (no resets between goals) in which the waypoint
+expert drives to a random goal cell, its actions get N(0, noise^2) added and are then clipped
+to [-1, 1], and a new goal is drawn on arrival or after a step limit.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from tqdm import tqdm
+
+from chdlite.cache import cache_dir, config_hash
+from chdlite.envs.expert import WaypointExpert
+from chdlite.envs.maps import EPISODE_STEPS, get_layout
+from chdlite.envs.maze import PymunkMazeEnv
+
+FORMAT_VERSION = 1
+"""Version of the ``.npz`` demonstration format; bump it when the layout or recipe changes."""
+
+ARRIVAL_DISTANCE = 0.1
+"""A goal counts as reached within this distance of its cell centre (D4RL's ``solve_thresh``)."""
+
+ARRIVAL_SPEED = 0.5
+"""... and below this speed. D4RL's own speed test compares a per-step displacement with 0.1,
+which always passes below its velocity clip; we ask the agent to have settled, which costs
+about ten steps per goal and makes the data show it stopping at goals."""
+
+_ARRAYS = ("observations", "actions", "goals", "new_goal")
+
+
+class DatasetError(ValueError):
+    """A demonstration file that cannot be trusted: unreadable, incomplete, altered or of
+    another format version."""
+
+
+@dataclass
+class Demonstrations:
+    """One continuous stream of expert transitions.
+
+    Attributes:
+        observations: [N, 4] float32, (x, y, vx, vy) before each action.
+        actions:      [N, 2] float32, the noisy clipped action taken.
+        goals:        [N, 2] float32, the goal (x, y) the expert was driving to.
+        new_goal:     [N] bool, True where a goal starts (always at index 0).
+        meta:         dict with maze, seed, action_noise, n_steps, format_version, ...
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    goals: np.ndarray
+    new_goal: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        n = len(self.observations)
+        specs = {"observations": (4, np.float32), "actions": (2, np.float32),
+                 "goals": (2, np.float32), "new_goal": (None, np.bool_)}
+        for name, (width, dtype) in specs.items():
+            arr = getattr(self, name)
+            if not isinstance(arr, np.ndarray) or arr.dtype != dtype:
+                raise ValueError(f"Demonstrations.{name} must be a {np.dtype(dtype).name} numpy array, "
+                                 f"got {type(arr).__name__} {getattr(arr, 'dtype', '')}")
+            want = (n,) if width is None else (n, width)
+            if arr.shape != want:
+                raise ValueError(f"Demonstrations.{name} must have shape {list(want)}, got {list(arr.shape)}")
+            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+                raise ValueError(f"Demonstrations.{name} holds NaN or inf")
+        if n == 0:
+            raise ValueError("Demonstrations must hold at least one step")
+        if not isinstance(self.meta, dict):
+            raise ValueError(f"Demonstrations.meta must be a dict, got {type(self.meta).__name__}")
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+    @property
+    def n_goals(self) -> int:
+        return int(self.new_goal.sum())
+
+
+# ----------------------------------------------------------------- generation
+def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
+                            action_noise: float = 0.5, max_segment_steps: Optional[int] = None,
+                            progress: bool = True) -> Demonstrations:
+    """Run the noisy expert for ``n_steps`` in one continuous pymunk episode.
+
+    The start is a random free cell (D4RL reset noise); every goal is a random free cell other
+    than the agent's current one (so no goal is reached at its first step). A new goal comes
+    when the agent is within ``ARRIVAL_DISTANCE`` of the goal and slower than
+    ``ARRIVAL_SPEED``, or after ``max_segment_steps`` steps on one goal (default: the maze's
+    episode length, 300 for custom grids). Every random draw comes from ``seed``.
+
+    Returns a :class:`Demonstrations` with N = ``n_steps``.
+    """
+    n_steps = _positive_int(n_steps, "n_steps")
+    seed = _int(seed, "seed")
+    try:
+        action_noise = float(action_noise)
+    except (TypeError, ValueError):
+        raise ValueError(f"action_noise must be a number, got {action_noise!r}") from None
+    if not math.isfinite(action_noise) or action_noise < 0:
+        raise ValueError(f"action_noise must be finite and >= 0, got {action_noise}")
+    layout = get_layout(maze)
+    if max_segment_steps is None:
+        max_segment_steps = EPISODE_STEPS.get(layout.name, 300)
+    max_segment_steps = _positive_int(max_segment_steps, "max_segment_steps")
+
+    rng = np.random.default_rng(seed)
+    env = PymunkMazeEnv(layout, task="multi2d")
+    env.reset(seed=int(rng.integers(2**31)))
+    expert = WaypointExpert(layout, rng)
+    noise = rng.normal(0.0, action_noise, size=(n_steps, 2)) if action_noise > 0 else np.zeros((n_steps, 2))
+
+    obs = np.empty((n_steps, 4), np.float32)
+    act = np.empty((n_steps, 2), np.float32)
+    goals = np.empty((n_steps, 2), np.float32)
+    new_goal = np.zeros(n_steps, bool)
+    free = layout.free_cells
+
+    def draw_goal(xy):
+        here = layout.xy_to_cell(xy)
+        choices = [c for c in free if c != here]
+        cell = choices[int(rng.integers(len(choices)))]
+        expert.set_goal(cell)
+        return layout.cell_to_xy(cell)
+
+    state = env.state
+    goal = draw_goal(state[:2])
+    gx, gy = float(goal[0]), float(goal[1])
+    new_goal[0] = True
+    seg = 0
+    arrivals = timeouts = 0
+    bar = tqdm(total=n_steps, desc=f"demos {layout.name}", leave=False, disable=not progress,
+               mininterval=0.5)
+    chunk = 5000
+    noise_list = noise.tolist()  # python floats: cheaper per step than numpy scalars
+    for t in range(n_steps):
+        ax, ay = expert.act(state).tolist()
+        nx, ny = noise_list[t]
+        a = (min(max(ax + nx, -1.0), 1.0), min(max(ay + ny, -1.0), 1.0))
+        obs[t] = state
+        act[t] = a
+        goals[t, 0], goals[t, 1] = gx, gy
+        o, *_ = env.step(a)
+        state = o["observation"]
+        seg += 1
+        arrived = (math.hypot(state[0] - gx, state[1] - gy) < ARRIVAL_DISTANCE
+                   and math.hypot(state[2], state[3]) < ARRIVAL_SPEED)
+        if (arrived or seg >= max_segment_steps) and t + 1 < n_steps:
+            arrivals += arrived
+            timeouts += not arrived
+            goal = draw_goal(state[:2])
+            gx, gy = float(goal[0]), float(goal[1])
+            new_goal[t + 1] = True
+            seg = 0
+        if (t + 1) % chunk == 0:
+            bar.update(chunk)
+    bar.update(n_steps - bar.n)
+    bar.close()
+    meta = {"maze": layout.name, "grid": layout.grid.tolist(), "seed": seed,
+            "action_noise": action_noise, "n_steps": n_steps, "max_segment_steps": max_segment_steps,
+            "arrival_distance": ARRIVAL_DISTANCE, "arrival_speed": ARRIVAL_SPEED,
+            "arrivals": int(arrivals), "timeouts": int(timeouts), "format_version": FORMAT_VERSION}
+    return Demonstrations(obs, act, goals, new_goal, meta)
+
+
+# ----------------------------------------------------------------- file format
+def _checksum(arrays: dict, meta_json: str) -> str:
+    h = hashlib.sha256()
+    for name in _ARRAYS:
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    h.update(meta_json.encode("utf-8"))
+    return h.hexdigest()
+
+
+def save_demonstrations(path, demos: Demonstrations) -> Path:
+    """Write ``demos`` to ``path`` (must end in ``.npz``) atomically: a temporary file in the
+    same folder, then a rename, so a crash never leaves a half-written file under ``path``.
+
+    The file holds the four arrays, ``meta`` (JSON), ``format_version`` and ``checksum``
+    (sha256 of the arrays and meta)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"demonstration files end in .npz, got {path}")
+    if not isinstance(demos, Demonstrations):
+        raise ValueError(f"save_demonstrations expects Demonstrations, got {type(demos).__name__}")
+    meta = dict(demos.meta, format_version=FORMAT_VERSION)
+    try:
+        meta_json = json.dumps(meta, sort_keys=True)
+    except TypeError as e:
+        raise ValueError(f"Demonstrations.meta must be JSON-serialisable: {e}") from None
+    arrays = {name: getattr(demos, name) for name in _ARRAYS}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays, meta=np.array(meta_json), format_version=np.array(FORMAT_VERSION),
+                     checksum=np.array(_checksum(arrays, meta_json)))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_demonstrations(path) -> Demonstrations:
+    """Read a file written by :func:`save_demonstrations`, checking everything.
+
+    Raises ``FileNotFoundError`` if it does not exist and :class:`DatasetError` if it is
+    truncated or corrupted, lacks a field, has another format version or fails its checksum.
+    Nothing is repaired: delete the file to regenerate it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no demonstration file at {path}")
+    want = set(_ARRAYS) | {"meta", "format_version", "checksum"}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = sorted(want - set(z.files))
+            if missing:
+                raise DatasetError(f"{path}: missing field(s) {missing}; not a chdlite demonstration "
+                                   f"file of format {FORMAT_VERSION} (delete it to regenerate)")
+            version = z["format_version"]
+            if version.shape != () or version.dtype.kind not in "iu" or int(version) != FORMAT_VERSION:
+                raise DatasetError(f"{path}: format version {version.tolist()!r}, this chdlite reads "
+                                   f"version {FORMAT_VERSION} (delete the file to regenerate it)")
+            data = {k: z[k] for k in want}
+    except DatasetError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, zipfile.LargeZipFile) as e:
+        raise DatasetError(f"{path}: unreadable or truncated demonstration file ({type(e).__name__}: "
+                           f"{e}); delete it to regenerate") from e
+    meta_json = str(data["meta"])
+    if _checksum(data, meta_json) != str(data["checksum"]):
+        raise DatasetError(f"{path}: checksum mismatch, the arrays were altered or corrupted "
+                           f"(delete the file to regenerate it)")
+    try:
+        meta = json.loads(meta_json)
+        return Demonstrations(*(data[k] for k in _ARRAYS), meta=meta)
+    except (ValueError, TypeError) as e:
+        raise DatasetError(f"{path}: invalid contents: {e}") from e
+
+
+def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_noise: float = 0.5,
+                   max_segment_steps: Optional[int] = None, progress: bool = True) -> Demonstrations:
+    """:func:`generate_demonstrations`, cached under ``<cache_dir>/data/<maze>-<hash>.npz``.
+
+    The hash covers the arguments, the maze grid and ``FORMAT_VERSION``. A cached file that
+    fails its checks raises :class:`DatasetError` rather than being regenerated silently."""
+    layout = get_layout(maze)
+    n_steps = _positive_int(n_steps, "n_steps")
+    if max_segment_steps is None:
+        max_segment_steps = EPISODE_STEPS.get(layout.name, 300)
+    key = {"maze": layout.name, "grid": layout.grid.tolist(), "n_steps": n_steps,
+           "seed": _int(seed, "seed"), "action_noise": float(action_noise),
+           "max_segment_steps": _positive_int(max_segment_steps, "max_segment_steps"),
+           "arrival": [ARRIVAL_DISTANCE, ARRIVAL_SPEED], "format_version": FORMAT_VERSION}
+    path = cache_dir() / "data" / f"{layout.name}-{config_hash(key)}.npz"
+    if path.exists():
+        demos = load_demonstrations(path)
+        got = {k: demos.meta.get(k) for k in ("maze", "n_steps", "seed", "action_noise", "max_segment_steps")}
+        if got != {k: key[k] for k in got}:
+            raise DatasetError(f"{path}: holds {got}, not the requested {({k: key[k] for k in got})}")
+        return demos
+    demos = generate_demonstrations(layout, n_steps, seed, action_noise, max_segment_steps, progress)
+    save_demonstrations(path, demos)
+    return demos
+
+
+# ----------------------------------------------------------------- normalisation
+class Normalizer:
+    """Per-dimension min-max scaling to [-1, 1] (Diffuser's ``LimitsNormalizer``).
+
+    ``normalize(x) = 2 (x - min) / (max - min) - 1`` over the last axis of D dimensions, for
+    numpy arrays or torch tensors ([..., D] in, the same shape out). Values outside the fitted
+    range map outside [-1, 1]; unlike Diffuser, :meth:`unnormalize` does not clip them. A
+    dimension that is constant in the fitting data raises ``ValueError`` (no epsilon): its
+    scale would be arbitrary.
+    """
+
+    def __init__(self, mins=None, maxs=None):
+        self.mins = self.maxs = None
+        if (mins is None) != (maxs is None):
+            raise ValueError("give both mins and maxs, or neither")
+        if mins is not None:
+            self._set(np.asarray(mins, dtype=np.float64), np.asarray(maxs, dtype=np.float64))
+
+    def _set(self, mins: np.ndarray, maxs: np.ndarray) -> None:
+        if mins.ndim != 1 or mins.shape != maxs.shape or mins.size == 0:
+            raise ValueError(f"mins and maxs must be 1-D of the same length D >= 1, got {mins.shape} "
+                             f"and {maxs.shape}")
+        if not (np.all(np.isfinite(mins)) and np.all(np.isfinite(maxs))):
+            raise ValueError("mins and maxs must be finite")
+        flat = np.flatnonzero(maxs <= mins)
+        if flat.size:
+            raise ValueError(f"dimension(s) {flat.tolist()} have max <= min (constant in the data?): "
+                             f"min-max scaling is undefined there")
+        self.mins, self.maxs = mins, maxs
+
+    @property
+    def dim(self) -> int:
+        self._check_fitted()
+        return int(self.mins.size)
+
+    def fit(self, x) -> "Normalizer":
+        """Take the per-dimension min and max of ``x`` [N, D] (or [..., D]); returns self."""
+        a = _to_numpy(x)
+        if a.ndim < 2 or a.shape[-1] == 0 or a.size == 0:
+            raise ValueError(f"fit expects data of shape [N, D] with N, D >= 1, got {list(a.shape)}")
+        a = a.reshape(-1, a.shape[-1])
+        if not np.all(np.isfinite(a)):
+            raise ValueError("fit data holds NaN or inf")
+        self._set(a.min(0).astype(np.float64), a.max(0).astype(np.float64))
+        return self
+
+    def _check_fitted(self):
+        if self.mins is None:
+            raise RuntimeError("Normalizer is not fitted: call fit(data) or from_state_dict(...)")
+
+    def _prepare(self, x):
+        """(x as a float array/tensor, mins, maxs) on x's device, in x's float dtype."""
+        self._check_fitted()
+        if not _is_torch(x):
+            x = np.asarray(x)
+        if x.ndim == 0 or x.shape[-1] != self.mins.size:
+            raise ValueError(f"expected a last dimension of {self.mins.size}, got shape {list(x.shape)}")
+        if _is_torch(x):
+            import torch
+
+            dtype = x.dtype if x.dtype.is_floating_point else torch.float32
+            return (x.to(dtype), torch.as_tensor(self.mins, dtype=dtype, device=x.device),
+                    torch.as_tensor(self.maxs, dtype=dtype, device=x.device))
+        dtype = x.dtype if x.dtype.kind == "f" else np.dtype(np.float64)
+        return x.astype(dtype, copy=False), self.mins.astype(dtype), self.maxs.astype(dtype)
+
+    def normalize(self, x):
+        """[..., D] raw -> [..., D] scaled (data range -> [-1, 1]); numpy or torch."""
+        x, lo, hi = self._prepare(x)
+        return 2.0 * (x - lo) / (hi - lo) - 1.0
+
+    def unnormalize(self, x):
+        """[..., D] scaled -> [..., D] raw, the inverse of :meth:`normalize`; numpy or torch."""
+        x, lo, hi = self._prepare(x)
+        return (x + 1.0) * 0.5 * (hi - lo) + lo
+
+    def state_dict(self) -> dict:
+        """``{"mins": [D] list, "maxs": [D] list}``, JSON-friendly."""
+        self._check_fitted()
+        return {"mins": self.mins.tolist(), "maxs": self.maxs.tolist()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "Normalizer":
+        if not isinstance(state, dict) or set(state) != {"mins", "maxs"}:
+            raise ValueError(f"Normalizer state must be a dict with exactly 'mins' and 'maxs', got "
+                             f"{sorted(state) if isinstance(state, dict) else type(state).__name__}")
+        return cls(state["mins"], state["maxs"])
+
+    def __repr__(self) -> str:
+        if self.mins is None:
+            return "Normalizer(unfitted)"
+        return f"Normalizer(mins={np.round(self.mins, 3).tolist()}, maxs={np.round(self.maxs, 3).tolist()})"
+
+
+def _is_torch(x) -> bool:
+    return type(x).__module__.split(".")[0] == "torch"
+
+
+def _to_numpy(x) -> np.ndarray:
+    if _is_torch(x):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+# ----------------------------------------------------------------- windows
+def windows(demos: Demonstrations, horizon: int, stride: int = 1) -> np.ndarray:
+    """Start indices [M] int64 of every ``horizon``-step window (0, stride, 2 stride, ...).
+
+    Windows may cross goal changes: the stream is one continuous trajectory, so every window
+    is physically consistent, and a planner trained on them learns to pass through cells
+    without stopping at each former goal."""
+    horizon = _positive_int(horizon, "horizon")
+    stride = _positive_int(stride, "stride")
+    n = len(demos)
+    if horizon > n:
+        raise ValueError(f"horizon {horizon} is longer than the {n} demonstration steps")
+    return np.arange(0, n - horizon + 1, stride, dtype=np.int64)
+
+
+def stack_window(demos: Demonstrations, starts, horizon: int) -> np.ndarray:
+    """Windows [B, horizon, 6] float32 with columns (x, y, vx, vy, ax, ay), state then action,
+    for the start indices ``starts`` [B] (each in 0 .. N - horizon)."""
+    horizon = _positive_int(horizon, "horizon")
+    s = np.asarray(starts)
+    if s.ndim != 1 or s.dtype.kind not in "iu":
+        raise ValueError(f"starts must be a 1-D integer array, got {s.dtype} of shape {list(s.shape)}")
+    n = len(demos)
+    bad = s[(s < 0) | (s > n - horizon)]
+    if bad.size:
+        raise ValueError(f"window start(s) {bad[:5].tolist()} out of range: with {n} steps and "
+                         f"horizon {horizon} starts must lie in 0..{n - horizon}")
+    idx = s[:, None] + np.arange(horizon)[None, :]
+    return np.concatenate([demos.observations[idx], demos.actions[idx]], axis=-1)
+
+
+def _positive_int(v, name: str) -> int:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    return int(v)
+
+
+def _int(v, name: str) -> int:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {v!r}")
+    return int(v)

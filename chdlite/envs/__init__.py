@@ -1,0 +1,40 @@
+"""Maze environments: a pymunk twin of D4RL Maze2D, its maps, and the waypoint expert.
+
+Importing this package registers the Gymnasium ids
+
+    chdlite/PymunkMaze-UMaze-v0   (300 steps)
+    chdlite/PymunkMaze-Medium-v0  (600 steps)
+    chdlite/PymunkMaze-Large-v0   (800 steps)
+
+``gymnasium.make(id, task="multi2d")`` switches to random goals.
+"""
+from __future__ import annotations
+
+import gymnasium
+
+from chdlite.envs.expert import WaypointExpert
+from chdlite.envs.maps import (EPISODE_STEPS, GOAL_CELLS, MAPS, MAZE_NAMES, MazeLayout,
+                               get_layout)
+from chdlite.envs.maze import GOAL_THRESHOLD, PymunkMazeEnv
+
+ENV_IDS = {
+    "umaze": "chdlite/PymunkMaze-UMaze-v0",
+    "medium": "chdlite/PymunkMaze-Medium-v0",
+    "large": "chdlite/PymunkMaze-Large-v0",
+}
+"""Registered Gymnasium id per maze name."""
+
+
+def _register() -> None:
+    for maze, env_id in ENV_IDS.items():
+        # Re-importing (e.g. importlib.reload in a notebook) must not register twice.
+        if env_id in gymnasium.registry:
+            continue
+        gymnasium.register(id=env_id, entry_point="chdlite.envs.maze:PymunkMazeEnv",
+                           max_episode_steps=EPISODE_STEPS[maze], kwargs={"maze_map": maze})
+
+
+_register()
+
+__all__ = ["ENV_IDS", "EPISODE_STEPS", "GOAL_CELLS", "GOAL_THRESHOLD", "MAPS", "MAZE_NAMES",
+           "MazeLayout", "PymunkMazeEnv", "WaypointExpert", "get_layout"]

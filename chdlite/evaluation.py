@@ -1,0 +1,438 @@
+"""Diffuser-style Maze2D evaluation: plan once, track the plan, sum D4RL's sparse reward.
+
+Scores are reported three ways: the raw return, D4RL's normalised score (its published
+random / expert constants, made in MuJoCo with a stale controller), and a self-measured
+normalised score (a random policy and a fresh expert per episode on the very same seeded
+starts and goals in this simulator). Success from the far start cells is reported apart,
+because starts next to the goal succeed almost whatever the plan.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional, Sequence
+
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+from chdlite.cache import cache_dir, config_hash
+from chdlite.envs.expert import WaypointExpert
+from chdlite.envs.maps import MazeLayout
+from chdlite.envs.maze import PHYSICS_VERSION, PymunkMazeEnv
+from chdlite.planners.base import Plan
+
+D4RL_REF = {"umaze": (23.85, 161.86), "medium": (13.13, 277.39), "large": (6.7, 273.99)}
+"""D4RL's (random, expert) returns for Maze2D; normalised score = 100 (R - min) / (max - min)."""
+
+REFERENCE_VERSION = 1  # bump when the reference policies change, to invalidate cached numbers
+
+Policy = Callable[[np.ndarray, int], np.ndarray]
+"""A closed-loop policy: ``policy(obs_vec [4], t) -> action [2]`` in [-1, 1]."""
+
+
+# ---------------------------------------------------------------- controllers
+def track_action(plan_states, t: int, obs_vec) -> np.ndarray:
+    """Diffuser's Maze2D tracking controller, action [2] in [-1, 1].
+
+    The waypoint is ``plan_states[t + 1]`` while ``t < H - 1``, afterwards the last plan state
+    with its velocity set to 0 (hold the end point). The action
+    ``(wp_pos - pos) + (wp_vel - vel)`` is clipped to [-1, 1] explicitly.
+
+    Args:
+        plan_states: [H, 4] (x, y, vx, vy) plan, H >= 1.
+        t: the current step, >= 0.
+        obs_vec: [4] current (x, y, vx, vy).
+    """
+    p = np.asarray(plan_states, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 4 or p.shape[0] < 1:
+        raise ValueError(f"plan_states must have shape [H, 4] with H >= 1, got {list(p.shape)}")
+    o = np.asarray(obs_vec, dtype=np.float64)
+    if o.shape != (4,) or not np.all(np.isfinite(o)):
+        raise ValueError(f"obs_vec must be a finite array of shape [4], got {obs_vec!r}")
+    if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, np.integer)) or t < 0:
+        raise ValueError(f"t must be a non-negative integer step, got {t!r}")
+    k = min(t + 1, p.shape[0] - 1)
+    if t < p.shape[0] - 1:
+        a = (p[k, :2] - o[:2]) + (p[k, 2:] - o[2:])
+    else:
+        a = (p[k, :2] - o[:2]) - o[2:]
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"plan state {k} is not finite: {p[k].tolist()}")
+    return np.clip(a, -1.0, 1.0)
+
+
+def random_policy(seed: int) -> Policy:
+    """Uniform random actions in [-1, 1] from ``default_rng(seed)`` (D4RL's reference minimum)."""
+    rng = np.random.default_rng(seed)
+    return lambda obs, t: rng.uniform(-1.0, 1.0, size=2)
+
+
+def expert_policy(layout: MazeLayout, goal_cell, seed: int) -> Policy:
+    """A fresh :class:`WaypointExpert` (jitter from ``default_rng(seed)``) acting closed-loop."""
+    expert = WaypointExpert(layout, np.random.default_rng(seed))
+    expert.set_goal(goal_cell)
+    return lambda obs, t: expert.act(obs)
+
+
+class ExpertPlanner:
+    """A Planner whose plan is the noiseless expert's own rollout in a private copy of the maze.
+
+    ``plan`` teleports a private :class:`PymunkMazeEnv` to the observation, runs a fresh expert
+    (jitter seeded by ``seed``) for ``horizon`` steps towards the goal cell, and returns the
+    visited states [horizon, 4] and actions [horizon, 2] as a :class:`Plan`. An upper
+    reference for planners, and a test double."""
+
+    def __init__(self, layout, horizon: int = 300):
+        self.env = PymunkMazeEnv(layout, task="multi2d")
+        self.layout = self.env.layout
+        if isinstance(horizon, (bool, np.bool_)) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        self.horizon = int(horizon)
+
+    def plan(self, obs, goal_xy, seed: int = 0) -> Plan:
+        goal_cell = self.layout.xy_to_cell(goal_xy)
+        self.env.set_state(obs)
+        policy = expert_policy(self.layout, self.layout.check_cell(goal_cell, "goal"), seed)
+        states = np.empty((self.horizon, 4))
+        actions = np.empty((self.horizon, 2))
+        s = np.asarray(obs, dtype=np.float64)
+        for t in range(self.horizon):
+            states[t] = s
+            actions[t] = policy(s, t)
+            s = self.env.step(actions[t])[0]["observation"]
+        return Plan(states, actions)
+
+
+# ---------------------------------------------------------------- episodes
+@dataclass
+class EpisodeResult:
+    """One evaluation episode.
+
+    Attributes:
+        seed: the episode's seed (reset, planner and policy).
+        start_cell, goal_cell: (row, column).
+        episode_return: sum of the D4RL reward over the episode.
+        success: whether the agent was ever within 0.5 of the goal.
+        first_success: the 1-based step at which it first was, or -1.
+        steps: steps taken.
+        plan: the planner's :class:`Plan` (``None`` for closed-loop policies).
+        path: [steps + 1, 2] executed (x, y), the start included.
+    """
+
+    seed: int
+    start_cell: tuple
+    goal_cell: tuple
+    episode_return: float
+    success: bool
+    first_success: int
+    steps: int
+    plan: Optional[Plan] = None
+    path: Optional[np.ndarray] = None
+
+
+def _episode_limit(env, max_steps):
+    if max_steps is not None:
+        if (isinstance(max_steps, (bool, np.bool_)) or not isinstance(max_steps, (int, np.integer))
+                or max_steps < 1):
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        return int(max_steps)
+    spec = getattr(env, "spec", None)
+    if spec is None or spec.max_episode_steps is None:
+        raise ValueError("env has no registered time limit; make it with gymnasium.make(...) or pass "
+                         "max_steps")
+    return int(spec.max_episode_steps)
+
+
+def _unwrap(env) -> PymunkMazeEnv:
+    u = getattr(env, "unwrapped", env)
+    if not isinstance(u, PymunkMazeEnv):
+        raise ValueError(f"evaluation runs on chdlite's PymunkMazeEnv, got {type(u).__name__}")
+    return u
+
+
+def rollout_policy(policy: Policy, env, seed: int, reset_cell=None, goal_cell=None,
+                   max_steps: Optional[int] = None, plan: Optional[Plan] = None) -> EpisodeResult:
+    """Run ``policy(obs_vec, t)`` for one episode (until the time limit or ``max_steps``)."""
+    u = _unwrap(env)
+    limit = _episode_limit(env, max_steps)
+    obs, _ = env.reset(seed=int(seed), options={"reset_cell": reset_cell, "goal_cell": goal_cell})
+    s = obs["observation"]
+    path = np.empty((limit + 1, 2))
+    path[0] = s[:2]
+    total, first, t = 0.0, -1, 0
+    while t < limit:
+        obs, r, terminated, truncated, info = env.step(policy(s, t))
+        s = obs["observation"]
+        t += 1
+        path[t] = s[:2]
+        total += r
+        if info["success"] and first < 0:
+            first = t
+        if terminated or truncated:
+            break
+    return EpisodeResult(int(seed), tuple(u.reset_cell), tuple(u.goal_cell), float(total), first >= 0,
+                         first, t, plan, path[: t + 1])
+
+
+def rollout(planner, env, seed: int, reset_cell=None, goal_cell=None,
+            max_steps: Optional[int] = None) -> EpisodeResult:
+    """Plan once at t = 0 with ``planner.plan(obs_vec, goal_xy, seed=seed)`` and track that plan
+    (:func:`track_action`) for the whole episode."""
+    if not callable(getattr(planner, "plan", None)):
+        raise ValueError(f"planner must have a plan(obs, goal_xy, seed) method (the Planner protocol), "
+                         f"got {type(planner).__name__}")
+    u = _unwrap(env)
+    holder = {}
+
+    def policy(s, t):
+        if t == 0:
+            p = planner.plan(np.array(s), np.array(u.goal), seed=int(seed))
+            if not isinstance(p, Plan):
+                raise ValueError(f"planner.plan must return a chdlite Plan, got {type(p).__name__}")
+            if not np.all(np.isfinite(p.states)):
+                raise ValueError("planner returned a plan with NaN or inf states")
+            holder["plan"] = p
+        return track_action(holder["plan"].states, t, s)
+
+    res = rollout_policy(policy, env, seed, reset_cell, goal_cell, max_steps)
+    res.plan = holder.get("plan")
+    return res
+
+
+# ---------------------------------------------------------------- setups
+def episode_setups(layout: MazeLayout, task: str, episodes: int, seed: int,
+                   exclude_goal_cell: bool = True, start_cells=None, fixed_goal=None) -> list:
+    """``[(seed_k, start_cell, goal_cell)]`` for k < episodes, from ``default_rng(seed + k)``.
+
+    The goal is ``fixed_goal`` for maze2d and a uniformly random free cell for multi2d; the
+    start is uniform over ``start_cells`` (default: all free cells), without the goal cell when
+    ``exclude_goal_cell`` (D4RL itself allows a start in the goal cell)."""
+    pool = layout.free_cells if start_cells is None else \
+        [layout.check_cell(c, "start cell") for c in start_cells]
+    if not pool:
+        raise ValueError("start_cells is empty")
+    out = []
+    for k in range(episodes):
+        rng = np.random.default_rng(seed + k)
+        if task == "maze2d":
+            goal = fixed_goal
+        else:
+            goal = layout.free_cells[int(rng.integers(len(layout.free_cells)))]
+        cand = [c for c in pool if c != goal] if exclude_goal_cell else list(pool)
+        if not cand:
+            raise ValueError(f"no start cell left for goal {goal} once the goal cell is excluded; "
+                             f"give other start_cells or exclude_goal_cell=False")
+        out.append((seed + k, cand[int(rng.integers(len(cand)))], goal))
+    return out
+
+
+def _make(env_id: str, task):
+    kwargs = {} if task is None else {"task": task}
+    env = gym.make(env_id, **kwargs)
+    _unwrap(env)
+    return env
+
+
+def _check_args(episodes, seed):
+    if isinstance(episodes, (bool, np.bool_)) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+
+
+def _setups_for(env, episodes, seed, exclude_goal_cell, start_cells):
+    u = _unwrap(env)
+    return episode_setups(u.layout, u.task, episodes, seed, exclude_goal_cell, start_cells, u.fixed_goal_cell)
+
+
+def reference_returns(env_id: str, episodes: int = 50, seed: int = 0, task: Optional[str] = None,
+                      exclude_goal_cell: bool = True, start_cells=None, progress: bool = True) -> dict:
+    """Per-episode returns of the random policy and of a fresh expert on the seeded setups
+    :func:`evaluate` uses, ``{"random": [N], "expert": [N]}`` float arrays.
+
+    Cached as JSON in ``<cache_dir>/reference/``; a damaged cache file raises ValueError
+    naming it (delete it to recompute)."""
+    _check_args(episodes, seed)
+    env = _make(env_id, task)
+    u = _unwrap(env)
+    setups = _setups_for(env, episodes, seed, exclude_goal_cell, start_cells)
+    key = {"env_id": env_id, "grid": u.layout.grid.tolist(), "task": u.task, "setups": setups,
+           "limit": _episode_limit(env, None), "physics": PHYSICS_VERSION, "version": REFERENCE_VERSION}
+    path = cache_dir() / "reference" / f"{u.layout.name}-{config_hash(key)}.json"
+    if path.exists():
+        try:
+            data = json.loads(path.read_text())
+            out = {k: np.asarray(data[k], dtype=np.float64) for k in ("random", "expert")}
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{path}: damaged reference cache ({e}); delete it to recompute") from e
+        if any(v.shape != (episodes,) for v in out.values()):
+            raise ValueError(f"{path}: holds {len(out['random'])} episodes, expected {episodes}; "
+                             f"delete it to recompute")
+        env.close()
+        return out
+    rand, expert = np.zeros(episodes), np.zeros(episodes)
+    for k, (s, start, goal) in enumerate(tqdm(setups, desc="reference", leave=False, disable=not progress)):
+        rand[k] = rollout_policy(random_policy(s), env, s, start, goal).episode_return
+        expert[k] = rollout_policy(expert_policy(u.layout, goal, s), env, s, start, goal).episode_return
+    env.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump({"key": key, "random": rand.tolist(), "expert": expert.tolist()}, f)
+    os.replace(tmp, path)
+    return {"random": rand, "expert": expert}
+
+
+# ---------------------------------------------------------------- scores
+def _mean_std_se(x: np.ndarray) -> tuple:
+    x = np.asarray(x, dtype=np.float64)
+    std = float(x.std(ddof=1)) if x.size > 1 else float("nan")
+    return float(x.mean()), std, std / math.sqrt(x.size) if x.size > 1 else float("nan")
+
+
+@dataclass
+class Scores:
+    """Results of :func:`evaluate`; per-episode arrays have length N = episodes.
+
+    Attributes:
+        env_id, maze, task: what was evaluated.
+        returns: [N] float, success: [N] bool, first_success: [N] int (-1 = never).
+        start_cells, goal_cells: [N, 2] int.
+        distances: [N] int, BFS distance in cells from start to goal.
+        farthest: [N] bool, start at the maximum BFS distance from that goal.
+        top_third: [N] bool, start among the third of free cells farthest from that goal.
+        ref_random, ref_expert: [N] reference returns on the same setups (None if skipped).
+        episodes: the :class:`EpisodeResult` list (plans and paths).
+    """
+
+    env_id: str
+    maze: str
+    task: str
+    seed: int
+    returns: np.ndarray
+    success: np.ndarray
+    first_success: np.ndarray
+    start_cells: np.ndarray
+    goal_cells: np.ndarray
+    distances: np.ndarray
+    farthest: np.ndarray
+    top_third: np.ndarray
+    ref_random: Optional[np.ndarray] = None
+    ref_expert: Optional[np.ndarray] = None
+    episodes: List[EpisodeResult] = field(default_factory=list, repr=False)
+
+    def normalized(self, which: str = "d4rl") -> Optional[np.ndarray]:
+        """Per-episode normalised scores [N] (x100): ``"d4rl"`` with D4RL's constants (None for
+        custom mazes) or ``"self"`` with the mean random / expert returns measured here."""
+        if which == "d4rl":
+            if self.maze not in D4RL_REF:
+                return None
+            lo, hi = D4RL_REF[self.maze]
+        elif which == "self":
+            if self.ref_random is None:
+                return None
+            lo, hi = float(self.ref_random.mean()), float(self.ref_expert.mean())
+            if hi <= lo:
+                raise ValueError(f"self-measured expert return {hi} is not above the random {lo}; "
+                                 f"cannot normalise")
+        else:
+            raise ValueError(f"which must be 'd4rl' or 'self', got {which!r}")
+        return 100.0 * (self.returns - lo) / (hi - lo)
+
+    def summary(self) -> dict:
+        """Means, standard deviations and standard errors (se = std / sqrt(N))."""
+        n = len(self.returns)
+        ret = _mean_std_se(self.returns)
+        sr = float(self.success.mean())
+        out = {"env_id": self.env_id, "task": self.task, "episodes": n,
+               "return_mean": ret[0], "return_std": ret[1], "return_se": ret[2],
+               "success_rate": sr, "success_se": math.sqrt(sr * (1 - sr) / n)}
+        for which in ("d4rl", "self"):
+            s = self.normalized(which)
+            m = _mean_std_se(s) if s is not None else (None, None, None)
+            out.update({f"{which}_score_mean": m[0], f"{which}_score_std": m[1], f"{which}_score_se": m[2]})
+        for name, mask in (("farthest", self.farthest), ("top_third", self.top_third)):
+            out[f"success_{name}"] = float(self.success[mask].mean()) if mask.any() else None
+            out[f"n_{name}"] = int(mask.sum())
+        out["ref_random_mean"] = None if self.ref_random is None else float(self.ref_random.mean())
+        out["ref_expert_mean"] = None if self.ref_expert is None else float(self.ref_expert.mean())
+        return out
+
+    def table(self) -> str:
+        s = self.summary()
+
+        def pm(prefix):
+            if s[f"{prefix}_mean"] is None:
+                return "n/a"
+            return f"{s[f'{prefix}_mean']:7.1f}  (std {s[f'{prefix}_std']:.1f}, se {s[f'{prefix}_se']:.1f})"
+
+        def rate(name):
+            v = s[f"success_{name}"]
+            return f"{100 * v:5.1f} %  (n={s[f'n_{name}']})" if v is not None else f"  n/a   (n=0)"
+
+        lines = [f"{self.env_id}  task={self.task}  episodes={s['episodes']}  seed={self.seed}",
+                 f"  return              {pm('return')}",
+                 f"  D4RL score          {pm('d4rl_score')}",
+                 f"  self-normalised     {pm('self_score')}"
+                 + ("" if s["ref_random_mean"] is None else
+                    f"   [random {s['ref_random_mean']:.1f}, expert {s['ref_expert_mean']:.1f}]"),
+                 f"  success             {100 * s['success_rate']:5.1f} %  (se {100 * s['success_se']:.1f})",
+                 f"  success, farthest   {rate('farthest')}",
+                 f"  success, far third  {rate('top_third')}"]
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.table()
+
+
+def _far_masks(layout: MazeLayout, starts, goals):
+    far, top = [], []
+    for s, g in zip(starts, goals):
+        d = layout.distances_from(g)
+        others = sorted((int(d[c]) for c in layout.free_cells if c != tuple(g)), reverse=True)
+        ds = int(d[tuple(s)])
+        far.append(ds == others[0])
+        top.append(ds >= others[max(0, math.ceil(len(others) / 3) - 1)])
+    return np.array(far, bool), np.array(top, bool)
+
+
+def evaluate(planner, env_id: str, episodes: int = 50, seed: int = 0, task: Optional[str] = None,
+             exclude_goal_cell: bool = True, start_cells: Optional[Sequence] = None,
+             reference: bool = True, progress: bool = True) -> Scores:
+    """Evaluate a planner (anything with ``plan(obs, goal_xy, seed) -> Plan``) on ``env_id``.
+
+    Episode k uses seed ``seed + k`` for its start / goal draw (:func:`episode_setups`), the
+    env reset and the planner. ``task`` overrides the registered task ("maze2d" / "multi2d");
+    ``start_cells`` restricts the starts; ``reference=False`` skips the self-measured
+    normalisation (:func:`reference_returns`, cached on disk)."""
+    _check_args(episodes, seed)
+    if not callable(getattr(planner, "plan", None)):
+        raise ValueError(f"planner must have a plan(obs, goal_xy, seed) method (the Planner protocol), "
+                         f"got {type(planner).__name__}")
+    env = _make(env_id, task)
+    u = _unwrap(env)
+    setups = _setups_for(env, episodes, seed, exclude_goal_cell, start_cells)
+    results = []
+    for s, start, goal in tqdm(setups, desc=f"evaluate {u.layout.name}", leave=False, disable=not progress):
+        results.append(rollout(planner, env, s, start, goal))
+    env.close()
+    starts = np.array([r.start_cell for r in results], dtype=np.int64)
+    goals = np.array([r.goal_cell for r in results], dtype=np.int64)
+    far, top = _far_masks(u.layout, starts, goals)
+    ref = reference_returns(env_id, episodes, seed, task, exclude_goal_cell, start_cells, progress) \
+        if reference else None
+    return Scores(
+        env_id=env_id, maze=u.layout.name, task=u.task, seed=int(seed),
+        returns=np.array([r.episode_return for r in results]),
+        success=np.array([r.success for r in results], bool),
+        first_success=np.array([r.first_success for r in results], np.int64),
+        start_cells=starts, goal_cells=goals,
+        distances=np.array([u.layout.cell_distance(s, g) for s, g in zip(starts, goals)], np.int64),
+        farthest=far, top_third=top,
+        ref_random=None if ref is None else ref["random"],
+        ref_expert=None if ref is None else ref["expert"],
+        episodes=results)

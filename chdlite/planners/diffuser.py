@@ -1,0 +1,152 @@
+"""The flat Diffuser planner (Janner et al. 2022): one diffusion model over the whole trajectory.
+
+A trajectory is ``tau = [B, H, 6]`` with rows ``(x, y, vx, vy, ax, ay)`` min-max normalised to
+[-1, 1]. Goal-reaching is conditioning by inpainting: the start state at index 0 and the goal
+state (goal xy, zero velocity) at index H-1 are written in after the initial noise and after
+every reverse step, and in training (so they carry no loss).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+
+from chdlite import data as data_lib
+from chdlite.configs import DiffuserConfig
+from chdlite.diffusion import GaussianDiffusion
+from chdlite.guidance import Inpaint
+from chdlite.nets import TemporalUnet
+from chdlite.planners.base import Plan
+from chdlite.training import cached, fit, seed_everything
+
+STATE_DIM, ACTION_DIM = 4, 2
+TRANSITION_DIM = STATE_DIM + ACTION_DIM
+
+
+def transitions(demos) -> np.ndarray:
+    """All demonstration steps as rows (x, y, vx, vy, ax, ay): [N, 6]."""
+    return np.concatenate([demos.observations, demos.actions], axis=1)
+
+
+def state_normalizer(normalizer: "data_lib.Normalizer") -> "data_lib.Normalizer":
+    """The state part (first 4 dimensions) of a trajectory normaliser."""
+    return data_lib.Normalizer(normalizer.mins[:STATE_DIM], normalizer.maxs[:STATE_DIM])
+
+
+def build(cfg: DiffuserConfig):
+    """The network and the diffusion schedule of a config."""
+    net = TemporalUnet(cfg.horizon, TRANSITION_DIM, dim=cfg.dim, dim_mults=cfg.dim_mults)
+    diffusion = GaussianDiffusion(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict)
+    return net, diffusion
+
+
+def endpoint_condition(start: torch.Tensor, goal: torch.Tensor, horizon: int) -> Inpaint:
+    """Inpaint the normalised start state at index 0 and goal state at index H-1.
+
+    start, goal: ``[B, 4]`` normalised states. Returns a condition for ``[B, H, 6]`` samples.
+    """
+    B = start.shape[0]
+    return Inpaint.at_indices((B, horizon, TRANSITION_DIM), {0: start, -1: goal}, dims=slice(0, STATE_DIM))
+
+
+class DiffuserPlanner:
+    """Plans with a trained (EMA) temporal U-Net; ``plan()`` returns a :class:`Plan`."""
+
+    def __init__(self, cfg: DiffuserConfig, net: TemporalUnet, diffusion: GaussianDiffusion,
+                 normalizer: "data_lib.Normalizer", history: Optional[dict] = None, checkpoint: Optional[dict] = None):
+        self.cfg, self.net, self.diffusion, self.normalizer = cfg, net.eval(), diffusion, normalizer
+        self.history = history or {}
+        self.checkpoint = checkpoint
+
+    @property
+    def horizon(self) -> int:
+        return self.cfg.horizon
+
+    def denoiser(self, x, t):
+        return self.net(x, t)
+
+    def condition_for(self, obs, goal_xy, batch: int = 1) -> Inpaint:
+        obs = np.asarray(obs, dtype=np.float64)
+        goal_xy = np.asarray(goal_xy, dtype=np.float64)
+        if obs.shape != (4,) or not np.isfinite(obs).all():
+            raise ValueError(f"obs must be a finite [x, y, vx, vy] vector of shape (4,), got {obs.shape}")
+        if goal_xy.shape != (2,) or not np.isfinite(goal_xy).all():
+            raise ValueError(f"goal_xy must be a finite (2,) vector, got shape {goal_xy.shape}")
+        goal_state = np.array([goal_xy[0], goal_xy[1], 0.0, 0.0])
+        states = state_normalizer(self.normalizer)
+        s0 = states.normalize(obs[None])
+        sg = states.normalize(goal_state[None])
+        s0 = torch.as_tensor(s0, dtype=torch.float32).expand(batch, -1)
+        sg = torch.as_tensor(sg, dtype=torch.float32).expand(batch, -1)
+        return endpoint_condition(s0, sg, self.horizon)
+
+    @torch.no_grad()
+    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False) -> Plan:
+        """Sample one trajectory from ``obs`` ([x, y, vx, vy]) to ``goal_xy``.
+
+        Returns a Plan with states [H, 4] and actions [H, 2] in environment coordinates; with
+        ``return_frames`` the whole chain x_T..x_0 is in ``plan.info["frames"]`` ([T+1, H, 6]).
+        """
+        g = torch.Generator().manual_seed(int(seed))
+        cond = self.condition_for(obs, goal_xy)
+        shape = (1, self.horizon, TRANSITION_DIM)
+        out = self.diffusion.sample(self.denoiser, shape, generator=g, condition=cond, return_frames=return_frames)
+        x0, frames = out if return_frames else (out, None)
+        traj = self.normalizer.unnormalize(x0[0].numpy())
+        info = {}
+        if frames is not None:
+            info["frames"] = self.normalizer.unnormalize(frames[:, 0].numpy())
+        return Plan(states=traj[:, :STATE_DIM], actions=traj[:, STATE_DIM:], subgoals=None, info=info)
+
+    @classmethod
+    def from_checkpoint(cls, cfg: DiffuserConfig, payload: dict, use_ema: bool = True, snapshot: Optional[int] = None):
+        net, diffusion = build(cfg)
+        if snapshot is not None:
+            state = payload["snapshots"][str(snapshot)]["net"]
+        else:
+            state = payload["ema" if use_ema else "state"]["net"]
+        net.load_state_dict(state)
+        normalizer = data_lib.Normalizer.from_state_dict(payload["extra"]["normalizer"])
+        return cls(cfg, net, diffusion, normalizer, history=payload["extra"].get("history"), checkpoint=payload)
+
+    def snapshots(self):
+        """Training steps at which EMA snapshots were kept (for learning curves)."""
+        return sorted(int(k) for k in (self.checkpoint or {}).get("snapshots", {}))
+
+    def at_snapshot(self, step: int) -> "DiffuserPlanner":
+        return DiffuserPlanner.from_checkpoint(self.cfg, self.checkpoint, snapshot=step)
+
+
+def training_data(cfg):
+    """Demonstrations, the fitted normaliser and the valid window starts for a config."""
+    demos = data_lib.demonstrations(maze=cfg.data.maze, n_steps=cfg.data.n_steps, seed=cfg.data.seed,
+                                    action_noise=cfg.data.action_noise)
+    normalizer = data_lib.Normalizer().fit(transitions(demos))
+    starts = data_lib.windows(demos, cfg.horizon)
+    return demos, normalizer, starts
+
+
+def _train(cfg: DiffuserConfig, progress: bool = True) -> dict:
+    demos, normalizer, starts = training_data(cfg)
+    gen = seed_everything(cfg.seed)
+    net, diffusion = build(cfg)
+
+    def loss_fn(step, g):
+        idx = torch.randint(0, len(starts), (cfg.batch_size,), generator=g).numpy()
+        batch = data_lib.stack_window(demos, starts[idx], cfg.horizon)
+        x0 = torch.as_tensor(normalizer.normalize(batch), dtype=torch.float32)
+        cond = endpoint_condition(x0[:, 0, :STATE_DIM], x0[:, -1, :STATE_DIM], cfg.horizon)
+        return {"loss": diffusion.training_loss(net, x0, generator=g, condition=cond)}
+
+    res = fit({"net": net}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
+              snapshot_every=cfg.snapshot_every, desc=f"train {cfg.name}", progress=progress,
+              lr_warmup=cfg.lr_warmup)
+    extra = {"normalizer": normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds}
+    return dict(modules=res.modules, ema=res.ema, extra=extra, snapshots=res.snapshots)
+
+
+def train(cfg: DiffuserConfig, retrain: bool = False, progress: bool = True) -> DiffuserPlanner:
+    """Train (or load from the cache) a Diffuser planner for ``cfg``."""
+    payload = cached("diffuser", cfg, lambda: _train(cfg, progress), retrain=retrain)
+    return DiffuserPlanner.from_checkpoint(cfg, payload)

@@ -1,0 +1,138 @@
+"""The joint diffusion model (JDM), Sec. 3.1 and Appendix C of the paper.
+
+Two chains over the subgoals tau^g ``[B, K, 4]`` and the trajectory tau^x ``[B, H, 6]`` are
+noised independently (Eq. (JDM forward)) and denoised jointly (Eq. (JDM reverse)):
+
+    p(tau^g_{0:T}, tau^x_{0:T}) = p(tau^g_T) p(tau^x_T)
+        prod_t  p_theta_g(tau^g_{t-1} | tau^g_t, tau^x_t)  p_theta_x(tau^x_{t-1} | tau^g_{t-1}, tau^x_t)
+
+so the HL denoiser reads the noisy trajectory and the LL denoiser reads the HL sample one step
+ahead. Here the subgoals are states of the trajectory itself (at K evenly spaced indices), the
+setting in which the paper argues JDM is "equivalent to the flat diffusion planner": the HL
+chain carries nothing the LL chain does not already hold.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+
+from chdlite import data as data_lib
+from chdlite.configs import JDMConfig
+from chdlite.diffusion import GaussianDiffusion
+from chdlite.guidance import Inpaint
+from chdlite.nets import MLPDenoiser, TemporalUnet
+from chdlite.planners.base import Plan
+from chdlite.planners.diffuser import (STATE_DIM, TRANSITION_DIM, endpoint_condition, state_normalizer,
+                                      training_data)
+from chdlite.training import cached, fit, seed_everything
+
+
+def subgoal_indices(horizon: int, n_subgoals: int) -> np.ndarray:
+    """K evenly spaced trajectory indices from 0 to H-1 (the first is the start, the last the goal)."""
+    if n_subgoals < 2:
+        raise ValueError(f"need at least 2 subgoals (start and goal), got {n_subgoals}")
+    return np.round(np.linspace(0, horizon - 1, n_subgoals)).astype(int)
+
+
+def build(cfg: JDMConfig):
+    K, H = cfg.n_subgoals, cfg.horizon
+    hl = MLPDenoiser(K, STATE_DIM, hidden=cfg.hl_hidden, depth=3, cond_dim=H * TRANSITION_DIM)
+    ll = TemporalUnet(H, TRANSITION_DIM, dim=cfg.dim, dim_mults=cfg.dim_mults, cond_dim=K * STATE_DIM)
+    diffusion = GaussianDiffusion(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict)
+    return hl, ll, diffusion
+
+
+def subgoal_condition(start: torch.Tensor, goal: torch.Tensor, K: int) -> Inpaint:
+    """Inpaint the first subgoal with the start state and the last with the goal: [B, K, 4]."""
+    return Inpaint.at_indices((start.shape[0], K, STATE_DIM), {0: start, -1: goal})
+
+
+class JDMPlanner:
+    """Samples (tau^g, tau^x) jointly; ``plan()`` returns the trajectory with the subgoals."""
+
+    def __init__(self, cfg: JDMConfig, hl, ll, diffusion, normalizer, history=None, checkpoint=None):
+        self.cfg, self.hl, self.ll, self.diffusion, self.normalizer = cfg, hl.eval(), ll.eval(), diffusion, normalizer
+        self.history = history or {}
+        self.checkpoint = checkpoint
+        self.index = subgoal_indices(cfg.horizon, cfg.n_subgoals)
+
+    @torch.no_grad()
+    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False) -> Plan:
+        obs = np.asarray(obs, dtype=np.float64)
+        goal_xy = np.asarray(goal_xy, dtype=np.float64)
+        if obs.shape != (4,) or goal_xy.shape != (2,):
+            raise ValueError(f"obs must have shape (4,) and goal_xy (2,), got {obs.shape} and {goal_xy.shape}")
+        g = torch.Generator().manual_seed(int(seed))
+        cfg, d = self.cfg, self.diffusion
+        states = state_normalizer(self.normalizer)
+        s0 = torch.as_tensor(states.normalize(obs[None]), dtype=torch.float32)
+        sg = torch.as_tensor(states.normalize(np.array([[goal_xy[0], goal_xy[1], 0.0, 0.0]])), dtype=torch.float32)
+        cond_g = subgoal_condition(s0, sg, cfg.n_subgoals)
+        cond_x = endpoint_condition(s0, sg, cfg.horizon)
+        tau_g = cond_g(torch.randn((1, cfg.n_subgoals, STATE_DIM), generator=g))
+        tau_x = cond_x(torch.randn((1, cfg.horizon, TRANSITION_DIM), generator=g))
+        frames_g, frames_x = [tau_g], [tau_x]
+        for t in range(d.T, 0, -1):
+            # HL step: tau^g_{t-1} ~ p(. | tau^g_t, tau^x_t)
+            tau_x_flat = tau_x.flatten(1)
+            step_g = d.reverse_step(lambda x, tt: self.hl(x, tt, tau_x_flat), tau_g, t, generator=g, condition=cond_g)
+            tau_g = step_g.x
+            # LL step: tau^x_{t-1} ~ p(. | tau^g_{t-1}, tau^x_t)
+            tau_g_flat = tau_g.flatten(1)
+            step_x = d.reverse_step(lambda x, tt: self.ll(x, tt, tau_g_flat), tau_x, t, generator=g, condition=cond_x)
+            tau_x = step_x.x
+            if return_frames:
+                frames_g.append(tau_g)
+                frames_x.append(tau_x)
+        traj = self.normalizer.unnormalize(tau_x[0].numpy())
+        subgoals = states.unnormalize(tau_g[0].numpy())
+        info = {"subgoal_index": self.index}
+        if return_frames:
+            info["frames"] = self.normalizer.unnormalize(torch.cat(frames_x).numpy())
+            info["subgoal_frames"] = states.unnormalize(torch.cat(frames_g).numpy())
+        return Plan(states=traj[:, :STATE_DIM], actions=traj[:, STATE_DIM:], subgoals=subgoals, info=info)
+
+    @classmethod
+    def from_checkpoint(cls, cfg: JDMConfig, payload: dict, use_ema: bool = True):
+        hl, ll, diffusion = build(cfg)
+        state = payload["ema" if use_ema else "state"]
+        hl.load_state_dict(state["hl"])
+        ll.load_state_dict(state["ll"])
+        normalizer = data_lib.Normalizer.from_state_dict(payload["extra"]["normalizer"])
+        return cls(cfg, hl, ll, diffusion, normalizer, history=payload["extra"].get("history"), checkpoint=payload)
+
+
+def _train(cfg: JDMConfig, progress: bool = True) -> dict:
+    demos, normalizer, starts = training_data(cfg)
+    gen = seed_everything(cfg.seed)
+    hl, ll, d = build(cfg)
+    index = torch.as_tensor(subgoal_indices(cfg.horizon, cfg.n_subgoals))
+
+    def loss_fn(step, g):
+        idx = torch.randint(0, len(starts), (cfg.batch_size,), generator=g).numpy()
+        x0 = torch.as_tensor(normalizer.normalize(data_lib.stack_window(demos, starts[idx], cfg.horizon)),
+                             dtype=torch.float32)
+        g0 = x0[:, index, :STATE_DIM]                      # tau^g_0: states on the trajectory
+        B = x0.shape[0]
+        t = torch.randint(1, d.T + 1, (B,), generator=g)
+        cond_x = endpoint_condition(x0[:, 0, :STATE_DIM], x0[:, -1, :STATE_DIM], cfg.horizon)
+        cond_g = subgoal_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals)
+        # independent forward processes (Eq. JDM forward); the LL reads tau^g one level less noisy
+        x_t = cond_x(d.q_sample(x0, t, generator=g))
+        g_prev = cond_g(d.q_sample(g0, t - 1, generator=g))
+        loss_g = d.training_loss(lambda x, tt: hl(x, tt, x_t.flatten(1)), g0, generator=g, condition=cond_g, t=t)
+        loss_x = d.training_loss(lambda x, tt: ll(x, tt, g_prev.flatten(1)), x0, generator=g, condition=cond_x, t=t)
+        return {"loss_g": loss_g, "loss_x": loss_x}
+
+    res = fit({"hl": hl, "ll": ll}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen,
+              ema_decay=cfg.ema_decay, desc=f"train {cfg.name}", progress=progress, lr_warmup=cfg.lr_warmup)
+    extra = {"normalizer": normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds}
+    return dict(modules=res.modules, ema=res.ema, extra=extra, snapshots=res.snapshots)
+
+
+def train(cfg: JDMConfig, retrain: bool = False, progress: bool = True) -> JDMPlanner:
+    """Train (or load from the cache) the joint diffusion model of ``cfg``."""
+    payload = cached("jdm", cfg, lambda: _train(cfg, progress), retrain=retrain)
+    return JDMPlanner.from_checkpoint(cfg, payload)

@@ -1,0 +1,232 @@
+"""Training loop, EMA weights, checkpoints and the on-disk model cache.
+
+* :func:`fit` runs seeded Adam steps on a loss function with an EMA copy of the weights and a
+  tqdm bar; it is deterministic on the CPU for a fixed seed.
+* :func:`save_checkpoint` / :func:`load_checkpoint` write and read one ``.pt`` file holding the
+  state dicts, the EMA state dicts, the full config and small extras (normaliser, history).
+  Loading uses ``torch.load(weights_only=True)``; a corrupted file or a config that differs from
+  the one expected raises :class:`CheckpointError`.
+* :func:`cached` trains once per config: the file name is a hash of the full config (data
+  included), so a later chapter reuses what an earlier one trained and any change retrains.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from chdlite.cache import cache_dir, config_hash
+
+CHECKPOINT_FORMAT = "chdlite-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: corrupted, of another format, or for another config."""
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seed torch's global RNG (network init) and return a generator for batches and noise."""
+    torch.manual_seed(seed)
+    g = torch.Generator()
+    g.manual_seed(seed)
+    return g
+
+
+class EMA:
+    """Exponential moving average of a module's parameters: theta_ema <- d theta_ema + (1 - d) theta."""
+
+    def __init__(self, model: nn.Module, decay: float = 0.995):
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"EMA decay must be in [0, 1), got {decay}")
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module):
+        for pe, p in zip(self.model.parameters(), model.parameters()):
+            pe.mul_(self.decay).add_(p.detach(), alpha=1 - self.decay)
+        for be, b in zip(self.model.buffers(), model.buffers()):
+            be.copy_(b)
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` returns: the trained modules, their EMA copies and the loss history."""
+
+    modules: Dict[str, nn.Module]
+    ema: Dict[str, nn.Module]
+    history: Dict[str, List[float]] = field(default_factory=dict)
+    snapshots: Dict[int, Dict[str, dict]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+LossFn = Callable[[int, torch.Generator], Dict[str, torch.Tensor]]
+
+
+def fit(modules: Dict[str, nn.Module], loss_fn: LossFn, *, steps: int, lr: float, generator: torch.Generator,
+        ema_decay: float = 0.995, grad_clip: Optional[float] = None, snapshot_every: int = 0,
+        desc: str = "training", log_every: int = 10, progress: bool = True,
+        lr_warmup: int = 0) -> FitResult:
+    """Minimise ``sum(loss_fn(step, generator).values())`` with Adam over all ``modules``.
+
+    Args:
+        modules: name -> module, all trained jointly by one optimizer.
+        loss_fn: returns a dict of named scalar losses for one batch (drawn from ``generator``).
+        steps: number of optimizer steps; lr: Adam learning rate; lr_warmup: linear warm-up steps.
+        ema_decay: EMA decay applied after every step.
+        snapshot_every: if > 0, keep the EMA state dicts every that many steps (learning curves).
+        log_every: record the mean loss over this many steps in ``history``.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    params = [p for m in modules.values() for p in m.parameters()]
+    opt = torch.optim.Adam(params, lr=lr)
+    ema = {k: EMA(m, ema_decay) for k, m in modules.items()}
+    history: Dict[str, List[float]] = {"step": []}
+    acc: Dict[str, float] = {}
+    snapshots: Dict[int, Dict[str, dict]] = {}
+    for m in modules.values():
+        m.train()
+    t0 = time.perf_counter()
+    bar = tqdm(range(1, steps + 1), desc=desc, disable=not progress, mininterval=2.0, dynamic_ncols=True)
+    for step in bar:
+        if lr_warmup:
+            for group in opt.param_groups:
+                group["lr"] = lr * min(1.0, step / lr_warmup)
+        losses = loss_fn(step, generator)
+        total = sum(losses.values())
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"non-finite loss at step {step}: { {k: float(v) for k, v in losses.items()} }")
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        if grad_clip:
+            torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        opt.step()
+        for k, m in modules.items():
+            ema[k].update(m)
+        for k, v in losses.items():
+            acc[k] = acc.get(k, 0.0) + float(v.detach())
+        if step % log_every == 0 or step == steps:
+            n = log_every if step % log_every == 0 else step % log_every
+            history["step"].append(step)
+            for k in losses:
+                history.setdefault(k, []).append(acc[k] / n)
+            acc = {}
+            bar.set_postfix({k: f"{history[k][-1]:.4f}" for k in losses})
+        if snapshot_every and (step % snapshot_every == 0 or step == steps):
+            snapshots[step] = {k: {n: v.clone() for n, v in e.model.state_dict().items()} for k, e in ema.items()}
+    bar.close()
+    for m in modules.values():
+        m.eval()
+    return FitResult(modules=modules, ema={k: e.model for k, e in ema.items()}, history=history,
+                     snapshots=snapshots, seconds=time.perf_counter() - t0)
+
+
+# -- checkpoints --------------------------------------------------------------------------------
+
+def config_to_dict(config) -> dict:
+    """A dataclass config (possibly nested) as plain JSON-able data."""
+    if dataclasses.is_dataclass(config):
+        config = dataclasses.asdict(config)
+    return json.loads(json.dumps(config, sort_keys=True))
+
+
+def save_checkpoint(path, *, kind: str, config, modules: Dict[str, nn.Module], ema: Dict[str, nn.Module],
+                    extra: Optional[dict] = None, snapshots: Optional[dict] = None) -> Path:
+    """Write a checkpoint atomically (temp file, then rename). ``extra`` must be tensors, numbers,
+    strings, lists or dicts of those (anything ``weights_only`` loading accepts)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cfg = config_to_dict(config)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "kind": kind,
+        "config_json": json.dumps(cfg, sort_keys=True),
+        "config_hash": config_hash(cfg),
+        "state": {k: m.state_dict() for k, m in modules.items()},
+        "ema": {k: m.state_dict() for k, m in ema.items()},
+        "extra": extra or {},
+        "snapshots": {str(k): v for k, v in (snapshots or {}).items()},
+    }
+    tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _diff(a: dict, b: dict, prefix: str = "") -> List[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if k not in a or k not in b:
+            out.append(f"{prefix}{k}: {'missing' if k not in a else a[k]!r} vs {'missing' if k not in b else b[k]!r}")
+        elif isinstance(a[k], dict) and isinstance(b[k], dict):
+            out += _diff(a[k], b[k], prefix + k + ".")
+        elif a[k] != b[k]:
+            out.append(f"{prefix}{k}: {a[k]!r} (file) vs {b[k]!r} (expected)")
+    return out
+
+
+def load_checkpoint(path, *, kind: Optional[str] = None, config=None) -> dict:
+    """Read a checkpoint with ``weights_only=True`` and validate it.
+
+    Raises :class:`CheckpointError` when the file is missing, unreadable or truncated, not a chdlite
+    checkpoint, of another version or kind, or (when ``config`` is given) made with a different
+    config — the message lists the differing fields.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for a damaged zip
+        raise CheckpointError(f"checkpoint {path} is corrupted or not a torch file: {type(e).__name__}: {e}") from e
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a chdlite checkpoint")
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {payload.get('version')}, "
+                              f"this chdlite reads version {CHECKPOINT_VERSION}")
+    if kind is not None and payload.get("kind") != kind:
+        raise CheckpointError(f"{path} holds a {payload.get('kind')!r} model, expected {kind!r}")
+    stored = json.loads(payload["config_json"])
+    if config_hash(stored) != payload.get("config_hash"):
+        raise CheckpointError(f"{path}: stored config does not match its hash (file damaged or edited)")
+    if config is not None:
+        want = config_to_dict(config)
+        if want != stored:
+            diffs = _diff(stored, want)
+            raise CheckpointError(f"{path} was trained with a different config: " + "; ".join(diffs[:8]))
+    payload["config"] = stored
+    return payload
+
+
+def checkpoint_path(kind: str, config) -> Path:
+    """Where the cache keeps the model of this config: ``<cache>/models/<kind>-<hash>.pt``."""
+    return cache_dir() / "models" / f"{kind}-{config_hash(config_to_dict(config))}.pt"
+
+
+def cached(kind: str, config, train: Callable[[], dict], retrain: bool = False) -> dict:
+    """Load the cached checkpoint of ``config`` or call ``train()`` and cache what it returns.
+
+    ``train`` returns the keyword arguments of :func:`save_checkpoint` other than path, kind and
+    config (modules, ema, extra, snapshots). Returns the loaded checkpoint payload either way, so
+    both paths give the same object.
+    """
+    path = checkpoint_path(kind, config)
+    if path.exists() and not retrain:
+        return load_checkpoint(path, kind=kind, config=config) | {"path": str(path), "from_cache": True}
+    parts = train()
+    save_checkpoint(path, kind=kind, config=config, **parts)
+    return load_checkpoint(path, kind=kind, config=config) | {"path": str(path), "from_cache": False}

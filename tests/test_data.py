@@ -1,0 +1,240 @@
+"""Demonstrations: the D4RL recipe, the checked file format, the cache, normaliser and windows."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from chdlite import cache
+from chdlite.data import (ARRIVAL_DISTANCE, ARRIVAL_SPEED, FORMAT_VERSION, DatasetError,
+                          Demonstrations, Normalizer, demonstrations, generate_demonstrations,
+                          load_demonstrations, save_demonstrations, stack_window, windows)
+from chdlite.envs import get_layout
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False)
+
+
+@pytest.fixture
+def tmp_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+# ---------------------------------------------------------------- generation
+def test_stream_shapes_and_recipe(demos):
+    n = 4000
+    assert demos.observations.shape == (n, 4) and demos.observations.dtype == np.float32
+    assert demos.actions.shape == (n, 2) and demos.actions.dtype == np.float32
+    assert demos.goals.shape == (n, 2) and demos.new_goal.shape == (n,) and demos.new_goal.dtype == bool
+    assert np.all(np.abs(demos.actions) <= 1.0)
+    # noise 0.5 then clip: many actions saturate, but not all
+    sat = np.mean(np.abs(demos.actions) == 1.0)
+    assert 0.2 < sat < 0.95
+    # one continuous stream: no step jumps further than the velocity clip allows
+    step = np.linalg.norm(np.diff(demos.observations[:, :2], axis=0), axis=1)
+    assert step.max() <= 5 * np.sqrt(2) * 0.01 + 1e-5
+    # goals are cell centres, constant between goal changes, and change where marked
+    lay = get_layout("umaze")
+    centres = {tuple(np.round(lay.cell_to_xy(c), 5)) for c in lay.free_cells}
+    assert {tuple(np.round(g, 5)) for g in demos.goals} <= centres
+    changed = np.r_[True, np.any(demos.goals[1:] != demos.goals[:-1], axis=1)]
+    np.testing.assert_array_equal(changed, demos.new_goal)
+    assert demos.n_goals >= 10 and demos.meta["timeouts"] == 0
+    assert demos.meta["maze"] == "umaze" and demos.meta["format_version"] == FORMAT_VERSION
+
+
+def test_arrivals_happen_at_the_goal(demos):
+    # each goal change (no timeouts here) starts from a state that arrived at the old goal
+    idx = np.flatnonzero(demos.new_goal)[1:]
+    d = np.linalg.norm(demos.observations[idx, :2] - demos.goals[idx - 1], axis=1)
+    speed = np.linalg.norm(demos.observations[idx, 2:], axis=1)
+    assert np.all(d < ARRIVAL_DISTANCE + 1e-5) and np.all(speed < ARRIVAL_SPEED + 1e-5)
+
+
+def test_generation_is_seeded(demos):
+    again = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False)
+    np.testing.assert_array_equal(again.observations, demos.observations)
+    other = generate_demonstrations("umaze", n_steps=500, seed=4, progress=False)
+    assert not np.array_equal(other.observations, demos.observations[:500])
+
+
+def test_segment_step_limit():
+    d = generate_demonstrations("large", n_steps=600, seed=0, max_segment_steps=50, progress=False)
+    starts = np.flatnonzero(d.new_goal)
+    assert np.diff(np.r_[starts, 600]).max() <= 50 and d.meta["timeouts"] > 0
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"n_steps": 0}, "n_steps"), ({"n_steps": 2.5}, "n_steps"), ({"action_noise": -1}, "action_noise"),
+    ({"maze": "nope"}, "unknown maze"), ({"max_segment_steps": 0}, "max_segment_steps"),
+])
+def test_generation_argument_checks(kwargs, message):
+    args = dict(maze="umaze", n_steps=10, progress=False)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        generate_demonstrations(**args)
+
+
+# ---------------------------------------------------------------- file format
+def test_save_load_round_trip(demos, tmp_path):
+    path = save_demonstrations(tmp_path / "d.npz", demos)
+    back = load_demonstrations(path)
+    for k in ("observations", "actions", "goals", "new_goal"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(demos, k))
+    assert back.meta == demos.meta
+    assert not list(tmp_path.glob("*.tmp"))  # the temporary file was renamed away
+
+
+def test_truncated_file(demos, tmp_path):
+    path = save_demonstrations(tmp_path / "d.npz", demos)
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(DatasetError, match="d.npz.*(unreadable|truncated)"):
+        load_demonstrations(path)
+
+
+def test_corrupted_bytes(demos, tmp_path):
+    path = save_demonstrations(tmp_path / "d.npz", demos)
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 3] ^= 0xFF  # inside the observations array
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="d.npz"):
+        load_demonstrations(path)
+
+
+def _rewrite(path, **changes):
+    with np.load(path, allow_pickle=False) as z:
+        fields = {k: z[k] for k in z.files}
+    fields.update(changes)
+    fields = {k: v for k, v in fields.items() if v is not None}
+    with open(path, "wb") as f:
+        np.savez(f, **fields)
+
+
+def test_checksum_mismatch(demos, tmp_path):
+    path = save_demonstrations(tmp_path / "d.npz", demos)
+    obs = demos.observations.copy()
+    obs[10, 0] += 0.25
+    _rewrite(path, observations=obs)
+    with pytest.raises(DatasetError, match="d.npz: checksum mismatch"):
+        load_demonstrations(path)
+
+
+def test_wrong_version_and_missing_field(demos, tmp_path):
+    path = save_demonstrations(tmp_path / "d.npz", demos)
+    _rewrite(path, format_version=np.array(FORMAT_VERSION + 1))
+    with pytest.raises(DatasetError, match=f"d.npz: format version {FORMAT_VERSION + 1}"):
+        load_demonstrations(path)
+    path = save_demonstrations(tmp_path / "e.npz", demos)
+    _rewrite(path, goals=None)
+    with pytest.raises(DatasetError, match=r"e.npz: missing field\(s\) \['goals'\]"):
+        load_demonstrations(path)
+    assert issubclass(DatasetError, ValueError)
+
+
+def test_not_a_zip_and_missing_file(tmp_path):
+    path = tmp_path / "junk.npz"
+    path.write_bytes(b"not a zip at all")
+    with pytest.raises(DatasetError, match="junk.npz"):
+        load_demonstrations(path)
+    with pytest.raises(FileNotFoundError, match="nothere.npz"):
+        load_demonstrations(tmp_path / "nothere.npz")
+    with pytest.raises(ValueError, match=".npz"):
+        save_demonstrations(tmp_path / "d.txt", generate_demonstrations("umaze", 5, progress=False))
+
+
+def test_demonstrations_validate_their_arrays():
+    n = 3
+    good = dict(observations=np.zeros((n, 4), np.float32), actions=np.zeros((n, 2), np.float32),
+                goals=np.zeros((n, 2), np.float32), new_goal=np.ones(n, bool))
+    Demonstrations(**good)
+    with pytest.raises(ValueError, match="actions must have shape"):
+        Demonstrations(**dict(good, actions=np.zeros((n, 3), np.float32)))
+    with pytest.raises(ValueError, match="float32"):
+        Demonstrations(**dict(good, goals=np.zeros((n, 2))))
+    with pytest.raises(ValueError, match="NaN"):
+        Demonstrations(**dict(good, observations=np.full((n, 4), np.nan, np.float32)))
+
+
+# ---------------------------------------------------------------- cache
+def test_cached_demonstrations(tmp_cache):
+    a = demonstrations("umaze", n_steps=300, seed=1, action_noise=0.5, progress=False)
+    files = list((tmp_cache / "data").glob("umaze-*.npz"))
+    assert len(files) == 1 and len(files[0].stem.split("-")[1]) == 16
+    mtime = files[0].stat().st_mtime_ns
+    b = demonstrations("umaze", n_steps=300, seed=1, action_noise=0.5, progress=False)
+    np.testing.assert_array_equal(a.observations, b.observations)
+    assert files[0].stat().st_mtime_ns == mtime  # read, not rewritten
+    demonstrations("umaze", n_steps=300, seed=2, action_noise=0.5, progress=False)
+    assert len(list((tmp_cache / "data").glob("umaze-*.npz"))) == 2
+    files[0].write_bytes(files[0].read_bytes()[:100])  # a damaged cache entry is reported, not redone
+    with pytest.raises(DatasetError, match=files[0].name):
+        demonstrations("umaze", n_steps=300, seed=1, action_noise=0.5, progress=False)
+
+
+def test_cache_dir_and_config_hash(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "c"))
+    assert cache.cache_dir() == tmp_path / "c" and (tmp_path / "c").is_dir()
+    monkeypatch.setenv("CHDLITE_CACHE", "")
+    with pytest.raises(ValueError, match="CHDLITE_CACHE"):
+        cache.cache_dir()
+    h = cache.config_hash({"a": 1, "b": [1, 2]})
+    assert len(h) == 16 and h == cache.config_hash({"b": (1, 2), "a": 1.0})
+    assert h != cache.config_hash({"a": 2, "b": [1, 2]})
+    with pytest.raises(TypeError, match="cannot hash"):
+        cache.config_hash({"a": object()})
+
+
+# ---------------------------------------------------------------- normaliser
+def test_normalizer_round_trip_numpy_and_torch(demos):
+    x = stack_window(demos, windows(demos, 16, stride=50), 16).reshape(-1, 6)
+    norm = Normalizer().fit(x)
+    y = norm.normalize(x)
+    assert y.dtype == np.float32
+    assert y.min() == pytest.approx(-1, abs=1e-6) and y.max() == pytest.approx(1, abs=1e-6)
+    np.testing.assert_allclose(norm.unnormalize(y), x, atol=1e-5)
+    t = torch.from_numpy(x).double()
+    yt = norm.normalize(t)
+    assert isinstance(yt, torch.Tensor) and yt.dtype == torch.float64
+    torch.testing.assert_close(norm.unnormalize(yt), t)
+    again = Normalizer.from_state_dict(norm.state_dict())
+    np.testing.assert_array_equal(again.normalize(x), y)
+    # values outside the fitted range are not clipped
+    assert norm.normalize(norm.maxs * 2 + 1)[0] > 1
+
+
+def test_normalizer_errors():
+    with pytest.raises(ValueError, match=r"dimension\(s\) \[1\]"):
+        Normalizer().fit(np.array([[0.0, 3.0], [1.0, 3.0]]))
+    norm = Normalizer().fit(np.array([[0.0, 1.0], [1.0, 3.0]]))
+    with pytest.raises(ValueError, match="last dimension of 2"):
+        norm.normalize(np.zeros((4, 3)))
+    with pytest.raises(RuntimeError, match="not fitted"):
+        Normalizer().normalize(np.zeros(2))
+    with pytest.raises(ValueError, match="NaN"):
+        Normalizer().fit(np.array([[0.0, np.nan], [1.0, 2.0]]))
+    with pytest.raises(ValueError, match="'mins' and 'maxs'"):
+        Normalizer.from_state_dict({"mins": [0.0]})
+
+
+# ---------------------------------------------------------------- windows
+def test_windows_and_stack(demos):
+    starts = windows(demos, 32, stride=7)
+    assert starts[0] == 0 and np.all(np.diff(starts) == 7) and starts[-1] <= len(demos) - 32
+    assert len(windows(demos, len(demos))) == 1
+    w = stack_window(demos, starts[[0, 5]], 32)
+    assert w.shape == (2, 32, 6) and w.dtype == np.float32
+    s = starts[5]
+    np.testing.assert_array_equal(w[1, :, :4], demos.observations[s:s + 32])
+    np.testing.assert_array_equal(w[1, :, 4:], demos.actions[s:s + 32])
+    with pytest.raises(ValueError, match="out of range"):
+        stack_window(demos, np.array([len(demos) - 31]), 32)
+    with pytest.raises(ValueError, match="integer"):
+        stack_window(demos, np.array([0.5]), 32)
+    with pytest.raises(ValueError, match="longer than"):
+        windows(demos, len(demos) + 1)
+    with pytest.raises(ValueError, match="stride"):
+        windows(demos, 4, stride=0)

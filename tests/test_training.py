@@ -1,0 +1,87 @@
+"""Checkpoints round-trip, mismatches and corruption are clear errors, training is deterministic."""
+import dataclasses
+
+import pytest
+import torch
+
+from chdlite.diffusion import GaussianDiffusion
+from chdlite.nets import MLPDenoiser
+from chdlite.training import CheckpointError, cached, fit, load_checkpoint, save_checkpoint, seed_everything
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyConfig:
+    hidden: int = 32
+    steps: int = 30
+    seed: int = 0
+
+
+def _toy_fit(cfg: ToyConfig, progress=False):
+    gen = seed_everything(cfg.seed)
+    net = MLPDenoiser(4, 2, hidden=cfg.hidden, depth=1)
+    d = GaussianDiffusion(10, predict="eps")
+    data = torch.randn(256, 4, 2, generator=torch.Generator().manual_seed(123)) * 0.3
+
+    def loss_fn(step, g):
+        idx = torch.randint(0, 256, (16,), generator=g)
+        return {"loss": d.training_loss(net, data[idx], generator=g)}
+
+    return fit({"net": net}, loss_fn, steps=cfg.steps, lr=1e-3, generator=gen, log_every=5, progress=progress)
+
+
+def test_same_seed_gives_identical_losses_and_weights():
+    a, b = _toy_fit(ToyConfig()), _toy_fit(ToyConfig())
+    assert a.history["loss"] == b.history["loss"]
+    for pa, pb in zip(a.ema["net"].parameters(), b.ema["net"].parameters()):
+        assert torch.equal(pa, pb)
+    c = _toy_fit(ToyConfig(seed=1))
+    assert c.history["loss"] != a.history["loss"]
+
+
+def test_checkpoint_round_trip_and_config_mismatch(tmp_path):
+    cfg = ToyConfig()
+    res = _toy_fit(cfg)
+    path = save_checkpoint(tmp_path / "m.pt", kind="toy", config=cfg, modules=res.modules, ema=res.ema,
+                           extra={"history": res.history})
+    payload = load_checkpoint(path, kind="toy", config=cfg)
+    net = MLPDenoiser(4, 2, hidden=32, depth=1)
+    net.load_state_dict(payload["ema"]["net"])
+    x, t = torch.randn(3, 4, 2), torch.tensor([1, 5, 9])
+    assert torch.equal(net(x, t), res.ema["net"](x, t))
+    assert payload["extra"]["history"]["loss"] == res.history["loss"]
+    with pytest.raises(CheckpointError, match="different config.*hidden"):
+        load_checkpoint(path, kind="toy", config=ToyConfig(hidden=64))
+    with pytest.raises(CheckpointError, match="expected 'other'"):
+        load_checkpoint(path, kind="other")
+
+
+def test_corrupted_or_foreign_checkpoint_is_a_clear_error(tmp_path):
+    cfg = ToyConfig()
+    res = _toy_fit(cfg)
+    path = save_checkpoint(tmp_path / "m.pt", kind="toy", config=cfg, modules=res.modules, ema=res.ema)
+    raw = path.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="corrupted"):
+        load_checkpoint(tmp_path / "trunc.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a chdlite checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_cache_trains_once_then_loads(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    calls = []
+
+    def train():
+        calls.append(1)
+        res = _toy_fit(ToyConfig())
+        return dict(modules=res.modules, ema=res.ema, extra={"history": res.history})
+
+    first = cached("toy", ToyConfig(), train)
+    second = cached("toy", ToyConfig(), train)
+    assert len(calls) == 1 and not first["from_cache"] and second["from_cache"]
+    assert str(tmp_path) in second["path"]
+    cached("toy", ToyConfig(steps=31), train)   # any config change retrains
+    assert len(calls) == 2

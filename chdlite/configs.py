@@ -47,6 +47,7 @@ class DiffuserConfig:
     schedule: str = "cosine"
     dim: int = 32
     dim_mults: Tuple[int, ...] = (1, 2, 4)
+    endpoint_cond: bool = False    # also feed the inpainted start and goal to every layer (see diffuser.py)
     batch_size: int = 32
     lr: float = 2e-4
     lr_warmup: int = 0
@@ -102,9 +103,14 @@ def _diffuser(maze: str, budget: str) -> DiffuserConfig:
                               data=DataConfig(maze=maze, n_steps=1_000_000),
                               horizon=horizon, n_diffusion_steps=T, dim_mults=(1, 4, 8),
                               lr=2e-4, train_steps=200_000, snapshot_every=20_000)
-    horizon = {"umaze": 128, "medium": 256, "large": 384}[maze]
+    # CPU recipe (chapter 3): a horizon that fits the demonstrations' pace (~43 steps per maze
+    # unit; the U-maze's farthest start is 6 units from the goal), the endpoints as a global
+    # condition, 32 steps, lr 1e-3 with warm-up, 24 base channels. Measured on the U-maze: 95-100 % success after
+    # 900-1200 steps. The Medium and Large horizons are scaled the same way but not yet tuned.
+    horizon = {"umaze": 192, "medium": 384, "large": 512}[maze]
     return DiffuserConfig(name=f"diffuser-{maze}", budget=budget, data=DataConfig(maze=maze),
-                          horizon=horizon, snapshot_every=500)
+                          horizon=horizon, n_diffusion_steps=32, endpoint_cond=True, dim=24, lr=1e-3, lr_warmup=200,
+                          train_steps=1200, snapshot_every=300)
 
 
 def _jdm(maze: str, budget: str) -> JDMConfig:
@@ -112,8 +118,8 @@ def _jdm(maze: str, budget: str) -> JDMConfig:
     n_sub = {"umaze": 5, "medium": 12, "large": 16}[maze]
     return JDMConfig(name=f"jdm-{maze}", budget=budget, data=base.data, horizon=base.horizon, n_subgoals=n_sub,
                      n_diffusion_steps=base.n_diffusion_steps, predict=base.predict, schedule=base.schedule,
-                     dim=base.dim, dim_mults=base.dim_mults, lr=base.lr, lr_warmup=base.lr_warmup,
-                     train_steps=base.train_steps if budget == "full" else 2000,
+                     dim=base.dim if budget == "full" else 16, dim_mults=base.dim_mults, lr=base.lr,
+                     lr_warmup=base.lr_warmup, train_steps=base.train_steps if budget == "full" else 800,
                      snapshot_every=0)
 
 

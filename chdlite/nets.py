@@ -100,7 +100,8 @@ class TemporalUnet(nn.Module):
     residual block, stride-2 downsampling and transposed-conv upsampling with skip connections.
 
     Args:
-        horizon: H, divisible by 2**(len(dim_mults) - 1).
+        horizon: H; if not divisible by 2**(len(dim_mults) - 1) it is padded inside (replicating
+            the last step) and the output cropped back to H.
         transition_dim: D, features per time step (state + action).
         dim: base channel count; level k has ``dim * dim_mults[k]`` channels.
         cond_dim: size of an optional flat condition vector (0: none).
@@ -110,9 +111,12 @@ class TemporalUnet(nn.Module):
                  cond_dim: int = 0, kernel_size: int = 5, n_groups: int = 8):
         super().__init__()
         down = 2 ** (len(dim_mults) - 1)
-        if horizon % down:
-            raise ValueError(f"horizon {horizon} must be divisible by {down} for dim_mults={tuple(dim_mults)}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.horizon, self.transition_dim = horizon, transition_dim
+        # a horizon that the stride-2 levels cannot halve exactly (5 HL subgoals, say) is
+        # padded at the end by repeating the last step, and the output is cropped back
+        self.padded_horizon = -(-horizon // down) * down
         dims = [transition_dim] + [dim * m for m in dim_mults]
         self.embed = _Embedding(dim, cond_dim)
         self.downs = nn.ModuleList()
@@ -141,6 +145,9 @@ class TemporalUnet(nn.Module):
         _check_x(x, self.horizon, self.transition_dim, "TemporalUnet")
         e = self.embed(t, cond, x.shape[0])
         h = x.transpose(1, 2)
+        pad = self.padded_horizon - self.horizon
+        if pad:
+            h = torch.nn.functional.pad(h, (0, pad), mode="replicate")
         skips = []
         for r1, r2, down in self.downs:
             h = r2(r1(h, e), e)
@@ -150,7 +157,7 @@ class TemporalUnet(nn.Module):
         for r1, r2, up in self.ups:
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(r2(r1(h, e), e))
-        return self.final(h).transpose(1, 2)
+        return self.final(h)[:, :, :self.horizon].transpose(1, 2)
 
 
 class MLPDenoiser(nn.Module):

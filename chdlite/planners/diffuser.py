@@ -36,7 +36,8 @@ def state_normalizer(normalizer: "data_lib.Normalizer") -> "data_lib.Normalizer"
 
 def build(cfg: DiffuserConfig):
     """The network and the diffusion schedule of a config."""
-    net = TemporalUnet(cfg.horizon, TRANSITION_DIM, dim=cfg.dim, dim_mults=cfg.dim_mults)
+    net = TemporalUnet(cfg.horizon, TRANSITION_DIM, dim=cfg.dim, dim_mults=cfg.dim_mults,
+                       cond_dim=2 * STATE_DIM if cfg.endpoint_cond else 0)
     diffusion = GaussianDiffusion(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict)
     return net, diffusion
 
@@ -48,6 +49,28 @@ def endpoint_condition(start: torch.Tensor, goal: torch.Tensor, horizon: int) ->
     """
     B = start.shape[0]
     return Inpaint.at_indices((B, horizon, TRANSITION_DIM), {0: start, -1: goal}, dims=slice(0, STATE_DIM))
+
+
+def endpoint_vector(cond: Inpaint) -> torch.Tensor:
+    """The inpainted start and goal states as one flat vector per sample: [B, 8]."""
+    return torch.cat([cond.values[:, 0, :STATE_DIM], cond.values[:, -1, :STATE_DIM]], dim=-1)
+
+
+def make_denoiser(net: TemporalUnet, cfg: DiffuserConfig, cond: Inpaint):
+    """f(x_t, t) for the sampler and the loss.
+
+    With ``cfg.endpoint_cond`` the network also receives the inpainted start and goal as a flat
+    vector added to its time embedding. This is our addition to Diffuser, not the paper's: a pure
+    inpainting model has to carry the endpoint information through the convolutions from the
+    two ends of the horizon, and on a CPU budget it learns to do so late and suddenly (the
+    calibration in anchors.md); giving the same information to every layer removes that wait.
+    Inpainting is still applied, so the endpoints stay exact. ``endpoint_cond=False`` is plain
+    Diffuser (the full budget, and an exercise of chapter 3).
+    """
+    if not cfg.endpoint_cond:
+        return lambda x, t: net(x, t)
+    vec = endpoint_vector(cond)
+    return lambda x, t: net(x, t, vec)
 
 
 class DiffuserPlanner:
@@ -63,8 +86,9 @@ class DiffuserPlanner:
     def horizon(self) -> int:
         return self.cfg.horizon
 
-    def denoiser(self, x, t):
-        return self.net(x, t)
+    def denoiser_for(self, cond: Inpaint):
+        """The denoiser f(x_t, t) of one planning problem (``cond``: its endpoint condition)."""
+        return make_denoiser(self.net, self.cfg, cond)
 
     def condition_for(self, obs, goal_xy, batch: int = 1) -> Inpaint:
         obs = np.asarray(obs, dtype=np.float64)
@@ -91,7 +115,7 @@ class DiffuserPlanner:
         g = torch.Generator().manual_seed(int(seed))
         cond = self.condition_for(obs, goal_xy)
         shape = (1, self.horizon, TRANSITION_DIM)
-        out = self.diffusion.sample(self.denoiser, shape, generator=g, condition=cond, return_frames=return_frames)
+        out = self.diffusion.sample(self.denoiser_for(cond), shape, generator=g, condition=cond, return_frames=return_frames)
         x0, frames = out if return_frames else (out, None)
         traj = self.normalizer.unnormalize(x0[0].numpy())
         info = {}
@@ -137,7 +161,7 @@ def _train(cfg: DiffuserConfig, progress: bool = True) -> dict:
         batch = data_lib.stack_window(demos, starts[idx], cfg.horizon)
         x0 = torch.as_tensor(normalizer.normalize(batch), dtype=torch.float32)
         cond = endpoint_condition(x0[:, 0, :STATE_DIM], x0[:, -1, :STATE_DIM], cfg.horizon)
-        return {"loss": diffusion.training_loss(net, x0, generator=g, condition=cond)}
+        return {"loss": diffusion.training_loss(make_denoiser(net, cfg, cond), x0, generator=g, condition=cond)}
 
     res = fit({"net": net}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
               snapshot_every=cfg.snapshot_every, desc=f"train {cfg.name}", progress=progress,

@@ -19,8 +19,8 @@ _TRAINERS = {}
 
 def _trainer(kind: str):
     if not _TRAINERS:
-        from chdlite.planners import diffuser, jdm
-        _TRAINERS.update(diffuser=diffuser.train, jdm=jdm.train)
+        from chdlite.planners import bhd, chd, diffuser, jdm
+        _TRAINERS.update(diffuser=diffuser.train, jdm=jdm.train, bhd=bhd.train, chd=chd.train)
     if kind not in _TRAINERS:
         raise ValueError(f"no planner of kind {kind!r}; known kinds: {sorted(_TRAINERS)}")
     return _TRAINERS[kind]

@@ -161,3 +161,263 @@ def get(name: str, budget: Optional[str] = None, **overrides):
     if unknown:
         raise TypeError(f"{type(cfg).__name__} has no field(s) {sorted(unknown)}")
     return dataclasses.replace(cfg, **overrides)
+
+
+# -- hierarchical planners (BHD, CHD) -----------------------------------------------------------
+
+HIER_SUBGOALS = {"umaze": 5, "medium": 12, "large": 16}   # the paper's HL horizons (Table 5)
+CLASSIFIER_MODES = ("none", "hl", "segment", "trajectory")
+SCHEDULE_MODES = ("async", "sync")
+PARALLEL_MODES = ("threads", "serial")
+LL_SUBGOAL_INPUTS = ("cond", "cond+inpaint", "hl_x0")
+
+
+@dataclass(frozen=True)
+class HLTrainConfig:
+    """What shapes the trained HL denoiser (the cache key of ``hier-hl`` checkpoints).
+
+    Shared by BHD and CHD: both levels' HL models are the same diffuser over tau^g [K, 4] with
+    the start and goal inpainted, so one trained HL serves both planners."""
+
+    data: DataConfig
+    n_subgoals: int
+    h: int
+    n_diffusion_steps: int
+    predict: str
+    schedule: str
+    dim: int
+    dim_mults: Tuple[int, ...]
+    batch_size: int
+    lr: float
+    lr_warmup: int
+    train_steps: int
+    ema_decay: float
+    seed: int
+    model_format: int
+
+
+@dataclass(frozen=True)
+class LLTrainConfig:
+    """What shapes the trained LL denoiser (cache key of ``bhd-ll`` / ``chd-ll`` checkpoints).
+
+    ``conditioning``: ``"inpaint"`` (BHD: both clean endpoints inpainted, no cond vector),
+    ``"inpaint+cond"`` (BHD: inpainted and also given as the cond vector),
+    ``"noisy_subgoals"`` (CHD: cond = the segment's subgoal pair noised to level t-1) or
+    ``"noisy_subgoals+endpoints"`` (CHD, and the pair at x_t's own level t also written into the
+    segment's endpoint states of x_t: inpainting with the HL chain's noisy values)."""
+
+    data: DataConfig
+    n_subgoals: int
+    h: int
+    n_diffusion_steps: int
+    predict: str
+    schedule: str
+    conditioning: str
+    dim: int
+    dim_mults: Tuple[int, ...]
+    batch_size: int
+    lr: float
+    lr_warmup: int
+    train_steps: int
+    ema_decay: float
+    seed: int
+    model_format: int
+
+
+@dataclass(frozen=True)
+class ClassifierTrainConfig:
+    """What shapes a trained classifier (cache key of ``hier-classifier`` checkpoints).
+
+    ``mode``: ``"hl"`` (value of tau^g_t), ``"segment"`` (one net shared by all segments, cond =
+    the noisy subgoal pair) or ``"trajectory"`` (one net over all segments and the subgoals)."""
+
+    data: DataConfig
+    n_subgoals: int
+    h: int
+    n_diffusion_steps: int
+    schedule: str
+    mode: str
+    reward_threshold: float
+    dim: int
+    dim_mults: Tuple[int, ...]
+    hidden: int
+    batch_size: int
+    lr: float
+    train_steps: int
+    ema_decay: float
+    seed: int
+    model_format: int
+
+
+@dataclass(frozen=True)
+class HierConfig:
+    """A hierarchical diffusion planner: BHD (``kind="bhd"``, Appendix B) or CHD (``"chd"``, Sec. 3.2).
+
+    Design: the config is flat, so ``get("chd-umaze", lambda_g=0.0)`` and ``dataclasses.replace``
+    work as for the other planners, but only the *model* fields enter a cache key. They are
+    gathered by :meth:`hl_key`, :meth:`ll_key` and :meth:`classifier_key` into the frozen
+    dataclasses above, one checkpoint per trained component. The *sampling* fields (``classifier``
+    mode, ``lambda_g``, ``lambda_x``, ``n_guide_steps``, ``t_stopgrad``, ``t_max``,
+    ``schedule_mode``, ``parallel``, ``intra_op_threads``, ``trace``) and ``name`` / ``budget`` are read only
+    at planning time, so an ablation that changes only them re-uses every trained network
+    (switching ``classifier`` to a mode not trained yet trains just that classifier).
+
+    Fields (model): ``data``; ``n_subgoals`` K (N = K-1 segments); ``h`` states per segment
+    (segment interval h-1); ``n_diffusion_steps`` T (HL and LL share one schedule); ``predict``
+    ("x0" or "eps"); ``schedule``; ``hl_dim``/``hl_dim_mults`` (HL TemporalUnet over [K, 4]);
+    ``ll_dim``/``ll_dim_mults`` (LL TemporalUnet over [h, 6]); ``ll_subgoal_input`` (CHD: how the
+    noisy subgoal pair enters the LL: ``"cond"``, the 8-value cond vector g_{t-1} only, or
+    ``"cond+inpaint"``, the cond vector and the pair at x_t's own level, g_t, written into the
+    segment's endpoint states, which then carry no loss; ``"hl_x0"``, not the paper's: BHD's LL
+    (clean endpoints inpainted, the same checkpoint) inpainted with the HL's current clean
+    estimate x0_theta_g(tau^g_t) of the subgoals; BHD ignores the field); ``ll_endpoint_cond``
+    (BHD's LL: the two inpainted clean endpoints also enter as the 8-value cond vector, the
+    chapter-3 Diffuser recipe, so BHD's and CHD's LLs have one architecture and differ only in
+    what the cond holds: clean subgoals or the noisy ones); ``cls_dim``/``cls_dim_mults``
+    (ValueNet of the segment / trajectory classifiers) and ``cls_hidden`` (MLPValue of the HL
+    classifier); ``batch_size`` (HL windows per step), ``ll_batch_size`` (segments per LL step),
+    ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
+    ``cls_train_steps``, ``ema_decay``, ``seed``, ``reward_threshold``.
+    """
+
+    name: str
+    budget: str
+    data: DataConfig
+    kind: str = "chd"
+    n_subgoals: int = 5
+    h: int = 32
+    n_diffusion_steps: int = 32
+    predict: str = "x0"
+    schedule: str = "cosine"
+    hl_dim: int = 32
+    hl_dim_mults: Tuple[int, ...] = (1, 2)
+    ll_dim: int = 32
+    ll_dim_mults: Tuple[int, ...] = (1, 2, 4)
+    ll_subgoal_input: str = "cond"   # CHD: "cond" | "cond+inpaint" | "hl_x0" (see the docstring)
+    ll_endpoint_cond: bool = True    # BHD's LL also reads its two clean endpoints as the cond vector
+    cls_dim: int = 16
+    cls_dim_mults: Tuple[int, ...] = (1, 2, 4)
+    cls_hidden: int = 256
+    batch_size: int = 32
+    ll_batch_size: int = 64
+    cls_batch_size: int = 64
+    lr: float = 2e-4
+    lr_warmup: int = 0
+    train_steps: int = 3000
+    cls_train_steps: int = 2000
+    ema_decay: float = 0.995
+    seed: int = 0
+    reward_threshold: float = 0.5
+    model_format: int = MODEL_FORMAT
+    # -- sampling only (never part of a cache key) --
+    classifier: str = "segment"      # "none" | "hl" | "segment" | "trajectory"
+    lambda_g: float = 1.0            # HL guidance scale (0: no LL -> HL feedback in CHD); log p(O) = R in steps
+    lambda_x: float = 1.0            # LL guidance scale (CHD)
+    n_guide_steps: int = 1
+    t_stopgrad: int = 0              # no guidance at classifier levels t < t_stopgrad
+    t_max: Optional[int] = 8         # no guidance at classifier levels t > t_max (None: none)
+    schedule_mode: str = "async"     # CHD: "async" (T+1 rounds) or "sync" (2T rounds)
+    parallel: str = "threads"        # async rounds: "threads" (concurrent HL and LL) or "serial"
+    intra_op_threads: Optional[int] = None  # torch threads during a threaded round (None: cores // 2)
+    trace: bool = True               # run the HL / LL denoisers as torch.jit traces when planning
+
+    SAMPLING_FIELDS = ("classifier", "lambda_g", "lambda_x", "n_guide_steps", "t_stopgrad", "t_max",
+                       "schedule_mode", "parallel", "intra_op_threads", "trace")
+
+    def __post_init__(self):
+        if self.kind not in ("bhd", "chd"):
+            raise ValueError(f"HierConfig.kind must be 'bhd' or 'chd', got {self.kind!r}")
+        if self.classifier not in CLASSIFIER_MODES:
+            raise ValueError(f"unknown classifier mode {self.classifier!r}; choose one of {CLASSIFIER_MODES}")
+        if self.kind == "bhd" and self.classifier not in ("none", "hl"):
+            raise ValueError(f"BHD guides its subgoals only: classifier must be 'none' or 'hl', "
+                             f"got {self.classifier!r}")
+        if self.schedule_mode not in SCHEDULE_MODES:
+            raise ValueError(f"unknown schedule_mode {self.schedule_mode!r}; choose one of {SCHEDULE_MODES}")
+        if self.parallel not in PARALLEL_MODES:
+            raise ValueError(f"unknown parallel mode {self.parallel!r}; choose one of {PARALLEL_MODES}")
+        if self.predict not in ("x0", "eps"):
+            raise ValueError(f"predict must be 'x0' or 'eps', got {self.predict!r}")
+        if self.ll_subgoal_input not in LL_SUBGOAL_INPUTS:
+            raise ValueError(f"ll_subgoal_input must be one of {LL_SUBGOAL_INPUTS}, got {self.ll_subgoal_input!r}")
+        if self.n_subgoals < 2 or self.h < 2:
+            raise ValueError(f"need n_subgoals >= 2 and h >= 2, got {self.n_subgoals} and {self.h}")
+
+    @property
+    def env_id(self) -> str:
+        return ENV_IDS[self.data.maze]
+
+    @property
+    def n_segments(self) -> int:
+        """N = K - 1."""
+        return self.n_subgoals - 1
+
+    @property
+    def plan_length(self) -> int:
+        """L = (K - 1)(h - 1) + 1 states in a joined plan."""
+        return (self.n_subgoals - 1) * (self.h - 1) + 1
+
+    @property
+    def ll_conditioning(self) -> str:
+        """How the LL is trained: "inpaint" / "inpaint+cond" (BHD, and CHD's "hl_x0": clean
+        endpoints inpainted, and with ``ll_endpoint_cond`` also given as the cond vector),
+        "noisy_subgoals" or "noisy_subgoals+endpoints" (CHD)."""
+        if self.kind == "bhd" or self.ll_subgoal_input == "hl_x0":
+            return "inpaint+cond" if self.ll_endpoint_cond else "inpaint"
+        return "noisy_subgoals+endpoints" if self.ll_subgoal_input == "cond+inpaint" else "noisy_subgoals"
+
+    def hl_key(self) -> HLTrainConfig:
+        return HLTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
+                             n_diffusion_steps=self.n_diffusion_steps, predict=self.predict,
+                             schedule=self.schedule, dim=self.hl_dim, dim_mults=tuple(self.hl_dim_mults),
+                             batch_size=self.batch_size, lr=self.lr, lr_warmup=self.lr_warmup,
+                             train_steps=self.train_steps, ema_decay=self.ema_decay, seed=self.seed,
+                             model_format=self.model_format)
+
+    def ll_key(self) -> LLTrainConfig:
+        return LLTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
+                             n_diffusion_steps=self.n_diffusion_steps, predict=self.predict,
+                             schedule=self.schedule,
+                             conditioning=self.ll_conditioning,
+                             dim=self.ll_dim, dim_mults=tuple(self.ll_dim_mults), batch_size=self.ll_batch_size,
+                             lr=self.lr, lr_warmup=self.lr_warmup, train_steps=self.train_steps,
+                             ema_decay=self.ema_decay, seed=self.seed, model_format=self.model_format)
+
+    def classifier_key(self, mode: Optional[str] = None) -> Optional[ClassifierTrainConfig]:
+        """The key of the classifier ``mode`` (default: this config's); None for ``"none"``."""
+        mode = self.classifier if mode is None else mode
+        if mode not in CLASSIFIER_MODES:
+            raise ValueError(f"unknown classifier mode {mode!r}; choose one of {CLASSIFIER_MODES}")
+        if mode == "none":
+            return None
+        return ClassifierTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
+                                     n_diffusion_steps=self.n_diffusion_steps, schedule=self.schedule,
+                                     mode=mode, reward_threshold=self.reward_threshold, dim=self.cls_dim,
+                                     dim_mults=tuple(self.cls_dim_mults), hidden=self.cls_hidden,
+                                     batch_size=self.cls_batch_size, lr=self.lr,
+                                     train_steps=self.cls_train_steps, ema_decay=self.ema_decay,
+                                     seed=self.seed, model_format=self.model_format)
+
+
+def _hier(kind: str, maze: str, budget: str) -> HierConfig:
+    K = HIER_SUBGOALS[maze]
+    classifier = "hl" if kind == "bhd" else "segment"
+    if budget == "full":
+        # Table 5: HL horizon 5/12/16 subgoals, LL horizon 32 (interval 31), 32 diffusion steps
+        # at both levels; Diffuser-size U-Nets (32 x (1, 4, 8)) and a D4RL-size stream.
+        return HierConfig(name=f"{kind}-{maze}", budget=budget, kind=kind,
+                          data=DataConfig(maze=maze, n_steps=1_000_000), n_subgoals=K,
+                          hl_dim=32, hl_dim_mults=(1, 2, 4), ll_dim=32, ll_dim_mults=(1, 4, 8),
+                          cls_dim=32, cls_dim_mults=(1, 2, 4), batch_size=32, ll_batch_size=256,
+                          cls_batch_size=256, train_steps=100_000, cls_train_steps=50_000,
+                          ll_endpoint_cond=False, classifier=classifier)
+    # CPU-sized, after the chapter-3 Diffuser recipe (lr 1e-3 with warm-up, endpoints also as a
+    # cond vector): a starting point that the chapters tune
+    return HierConfig(name=f"{kind}-{maze}", budget=budget, kind=kind, data=DataConfig(maze=maze),
+                      n_subgoals=K, classifier=classifier, lr=1e-3, lr_warmup=200, train_steps=1500,
+                      cls_train_steps=1000, ll_batch_size=32)
+
+
+for _m in ("umaze", "medium", "large"):
+    for _k in ("bhd", "chd"):
+        register(f"{_k}-{_m}", (lambda k, m: lambda b: _hier(k, m, b))(_k, _m))

@@ -427,3 +427,123 @@ def _int(v, name: str) -> int:
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
         raise ValueError(f"{name} must be an integer, got {v!r}")
     return int(v)
+
+
+# ----------------------------------------------------------------- hierarchical split
+REWARD_THRESHOLD = 0.5
+"""A plan 'has reached' its goal within this distance (D4RL's sparse-reward radius)."""
+
+
+def hierarchical_length(n_subgoals: int, h: int) -> int:
+    """L = (K - 1)(h - 1) + 1: the steps covered by K subgoals joined by K - 1 segments of h
+    states each, neighbouring segments sharing their endpoint (segment interval h - 1)."""
+    K = _positive_int(n_subgoals, "n_subgoals")
+    h = _positive_int(h, "h")
+    if K < 2:
+        raise ValueError(f"a hierarchical window needs n_subgoals >= 2 (start and goal), got {K}")
+    if h < 2:
+        raise ValueError(f"a segment needs h >= 2 states, got {h}")
+    return (K - 1) * (h - 1) + 1
+
+
+def subgoal_indices(n_subgoals: int, h: int) -> np.ndarray:
+    """Window indices [K] of the subgoals: 0, h-1, 2(h-1), ..., L-1 (first = start, last = goal)."""
+    hierarchical_length(n_subgoals, h)
+    return np.arange(n_subgoals, dtype=np.int64) * (h - 1)
+
+
+def hierarchical_windows(demos: Demonstrations, n_subgoals: int, h: int, stride: int = 1) -> np.ndarray:
+    """Start indices [M] int64 of every hierarchical window of the stream.
+
+    A window holds L = (K - 1)(h - 1) + 1 consecutive steps; cut it with
+    :func:`hierarchical_split` (or take both parts at once with :func:`stack_hierarchical`):
+
+    * the HL sample tau^g = the K boundary states at indices ``subgoal_indices(K, h)``, [K, 4];
+      tau^g[0] is the window's start, tau^g[-1] its goal;
+    * the LL samples tau^x = the N = K - 1 segments, [N, h, 6]; segment i runs from subgoal i to
+      subgoal i + 1 inclusive (window indices i(h-1) .. (i+1)(h-1)), so neighbouring segments
+      share one endpoint and segment i starts and ends exactly on its two subgoals.
+
+    Like :func:`windows`, windows may cross the expert's goal changes."""
+    return windows(demos, hierarchical_length(n_subgoals, h), stride)
+
+
+def hierarchical_split(window, n_subgoals: int, h: int):
+    """Cut windows into the HL and LL samples (no copy of the data beyond the gather).
+
+    window: [B, L, 6] or [L, 6] (numpy or torch), L = (K-1)(h-1)+1, columns (x, y, vx, vy, ax, ay).
+    Returns ``(tau_g, tau_x)``: tau_g [B, K, 4] (states at the subgoal indices) and
+    tau_x [B, K-1, h, 6] (the segments), without the B axis for a single window.
+    """
+    L = hierarchical_length(n_subgoals, h)
+    single = window.ndim == 2
+    w = window[None] if single else window
+    if w.ndim != 3 or w.shape[1] != L or w.shape[2] != 6:
+        raise ValueError(f"hierarchical windows for K={n_subgoals}, h={h} have shape [B, {L}, 6], "
+                         f"got {list(window.shape)}")
+    sub = subgoal_indices(n_subgoals, h)
+    seg = sub[:-1, None] + np.arange(h)[None, :]                 # [N, h] window indices
+    if _is_torch(w):
+        import torch
+
+        tau_g = w[:, torch.as_tensor(sub), :4]
+        tau_x = w[:, torch.as_tensor(seg)]
+    else:
+        tau_g = w[:, sub, :4]
+        tau_x = w[:, seg]
+    return (tau_g[0], tau_x[0]) if single else (tau_g, tau_x)
+
+
+def stack_hierarchical(demos: Demonstrations, starts, n_subgoals: int, h: int):
+    """Windows and their split for start indices ``starts`` [B] (from :func:`hierarchical_windows`).
+
+    Returns ``(window [B, L, 6], tau_g [B, K, 4], tau_x [B, K-1, h, 6])``, float32, raw units."""
+    L = hierarchical_length(n_subgoals, h)
+    w = stack_window(demos, starts, L)
+    tau_g, tau_x = hierarchical_split(w, n_subgoals, h)
+    return w, tau_g, tau_x
+
+
+def steps_to_goal(window, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
+    """k* = the first window index whose (x, y) lies within ``threshold`` of the window's final
+    (x, y) (the goal). window: [B, L, >=2] or [L, >=2]. Returns int64 [B] (or a scalar); always
+    <= L - 1 because the last step is at distance 0."""
+    w = _to_numpy(window)
+    single = w.ndim == 2
+    w = w[None] if single else w
+    if w.ndim != 3 or w.shape[-1] < 2 or w.shape[1] < 1:
+        raise ValueError(f"steps_to_goal expects windows [B, L, D>=2], got {list(np.shape(window))}")
+    if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0):
+        raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}")
+    d = np.linalg.norm(w[:, :, :2] - w[:, -1:, :2], axis=-1)     # [B, L]
+    k = np.argmax(d <= threshold, axis=1).astype(np.int64)         # first True (the last is True)
+    return k[0] if single else k
+
+
+def segment_rewards(window, n_subgoals: int, h: int, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
+    """Per-segment reward: the negative number of steps spent before reaching the goal.
+
+    Definition (exact). The goal is the window's final (x, y). Let k* be the first index
+    k in 0..L-1 with ||xy_k - xy_{L-1}|| <= ``threshold`` (:func:`steps_to_goal`). The step
+    reward is r_k = -1 for k < k* and 0 for k >= k*. Step k belongs to the segment that *starts*
+    it: segment i (0-based) owns the h - 1 steps k = i(h-1) .. (i+1)(h-1) - 1, i.e. its first
+    state and every other one except its last, which it shares with segment i + 1 (the very last
+    window state L - 1 is owned by nobody: being at the goal costs nothing). So each shared
+    endpoint is counted once, in the segment it begins, and
+
+        R_i = sum_{k = i(h-1)}^{(i+1)(h-1)-1} r_k = -clip(k* - i(h-1), 0, h - 1),
+        sum_i R_i = -k*   (the window's total reward, what the HL classifier predicts).
+
+    This is the paper's segment sum sum_{k=(i-1)h}^{ih-1} r(s_k, a_k) (Appendix D) with the
+    segments overlapping by one state. window: [B, L, >=2] or [L, >=2] raw env units with
+    L = (K-1)(h-1)+1. Returns float32 [B, K-1] (or [K-1] for one window), values in [-(h-1), 0].
+    """
+    L = hierarchical_length(n_subgoals, h)
+    w = _to_numpy(window)
+    if w.ndim not in (2, 3) or w.shape[-2] != L:
+        raise ValueError(f"segment_rewards expects windows [B, {L}, D] or [{L}, D] for K={n_subgoals}, "
+                         f"h={h}, got {list(w.shape)}")
+    k = np.atleast_1d(steps_to_goal(w, threshold))                 # [B]
+    first = subgoal_indices(n_subgoals, h)[:-1]                    # [N] first step of each segment
+    r = -np.clip(k[:, None] - first[None, :], 0, h - 1).astype(np.float32)
+    return r[0] if w.ndim == 2 else r

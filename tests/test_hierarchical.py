@@ -1,0 +1,293 @@
+"""BHD and CHD: the hierarchical split, the reward, tiny trained planners, schedules and ablations."""
+import dataclasses
+import threading
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import chdlite
+from chdlite import data as data_lib
+from chdlite.planners import bhd, chd
+from chdlite.planners import hierarchy as H
+
+TINY = dict(train_steps=6, cls_train_steps=6, n_diffusion_steps=4, n_subgoals=3, h=8, hl_dim=8, hl_dim_mults=(1, 2),
+            ll_dim=8, ll_dim_mults=(1, 2), cls_dim=8, cls_dim_mults=(1, 2), cls_hidden=16, batch_size=4,
+            ll_batch_size=4, cls_batch_size=4, data=dict(n_steps=3000), t_max=None)
+OBS, GOAL = np.array([3.0, 1.0, 0.0, 0.0]), np.array([1.0, 1.0])
+T, K, h = 4, 3, 8
+L = (K - 1) * (h - 1) + 1
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    path = tmp_path_factory.mktemp("cache")
+    mp.setenv("CHDLITE_CACHE", str(path))
+    torch.set_num_threads(1)
+    yield path
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def planners(cache):
+    b = chdlite.train(chdlite.configs.get("bhd-umaze", **TINY), progress=False)
+    c = chdlite.train(chdlite.configs.get("chd-umaze", **TINY), progress=False)
+    return b, c
+
+
+# ------------------------------------------------------------------------------ the split
+def _line_window(K, h):
+    L = (K - 1) * (h - 1) + 1
+    w = np.zeros((L, 6), np.float32)
+    w[:, 0] = np.arange(L)                      # x = index: every state is identifiable
+    w[:, 5] = -np.arange(L)
+    return w
+
+
+def test_split_shares_endpoints_and_takes_boundary_states():
+    assert data_lib.hierarchical_length(5, 32) == 125 and data_lib.hierarchical_length(16, 32) == 466
+    w = _line_window(4, 5)                      # L = 13
+    tau_g, tau_x = data_lib.hierarchical_split(w, 4, 5)
+    assert tau_g.shape == (4, 4) and tau_x.shape == (3, 5, 6)
+    np.testing.assert_array_equal(tau_g[:, 0], [0, 4, 8, 12])            # first = start, last = goal
+    for i in range(3):
+        np.testing.assert_array_equal(tau_x[i, :, 0], np.arange(4 * i, 4 * i + 5))
+        np.testing.assert_array_equal(tau_x[i, 0, :4], tau_g[i])            # segment i: g_i ...
+        np.testing.assert_array_equal(tau_x[i, -1, :4], tau_g[i + 1])       # ... to g_{i+1}, inclusive
+    # batched, numpy and torch alike; and the joined segments give the window back
+    tg, tx = data_lib.hierarchical_split(torch.as_tensor(np.stack([w, w + 1])), 4, 5)
+    assert tg.shape == (2, 4, 4) and tx.shape == (2, 3, 5, 6)
+    np.testing.assert_array_equal(H.join_segments(tx.reshape(6, 5, 6), 3)[1].numpy(), w + 1)
+    with pytest.raises(ValueError, match="shape"):
+        data_lib.hierarchical_split(w[:-1], 4, 5)
+
+
+def test_hierarchical_windows_on_a_stream(cache):
+    demos = data_lib.demonstrations(maze="umaze", n_steps=3000, seed=0, progress=False)
+    starts = data_lib.hierarchical_windows(demos, K, h)
+    assert starts[0] == 0 and starts[-1] == 3000 - L and len(starts) == 3000 - L + 1
+    w, tau_g, tau_x = data_lib.stack_hierarchical(demos, starts[[0, 7]], K, h)
+    assert w.shape == (2, L, 6) and tau_g.shape == (2, K, 4) and tau_x.shape == (2, K - 1, h, 6)
+    np.testing.assert_array_equal(tau_g[1, 1], demos.observations[7 + h - 1])
+
+
+def test_segment_rewards_count_steps_before_the_goal():
+    K, h = 4, 5
+    w = _line_window(K, h)                      # moves 1 per step: only the last state is at the goal
+    np.testing.assert_array_equal(data_lib.segment_rewards(w, K, h), [-4, -4, -4])
+    assert data_lib.steps_to_goal(w) == 12
+    # the agent arrives within 0.5 of the goal at index 6 and stays: k* = 6
+    w2 = w.copy()
+    w2[6:, 0] = 12.0
+    w2[6, 0] = 11.6
+    np.testing.assert_array_equal(data_lib.segment_rewards(w2, K, h), [-4, -2, 0])
+    # already at the goal: nothing to pay; threshold widens the goal
+    w3 = np.zeros_like(w)
+    np.testing.assert_array_equal(data_lib.segment_rewards(w3, K, h), [0, 0, 0])
+    np.testing.assert_array_equal(data_lib.segment_rewards(w, K, h, threshold=4.0), [-4, -4, 0])
+    # batched: [B, N], the sum is minus the steps to the goal
+    r = data_lib.segment_rewards(np.stack([w, w2, w3]), K, h)
+    assert r.shape == (3, 3) and r.dtype == np.float32
+    np.testing.assert_array_equal(-r.sum(1), data_lib.steps_to_goal(np.stack([w, w2, w3])))
+    with pytest.raises(ValueError):
+        data_lib.segment_rewards(w[:-2], K, h)
+
+
+def test_chd_ll_training_batch_noises_pairs_one_level_less(cache):
+    cfg = chdlite.configs.get("chd-umaze", **TINY)
+    hd = H.HierData(cfg)
+    d = H.build_diffusion(cfg)
+    x0, t, pair_t, cond = chd.ll_training_batch(cfg, d, hd, 64, torch.Generator().manual_seed(0))
+    assert x0.shape == (64, h, 6) and pair_t.shape == (64, 8)
+    pair0 = torch.cat([x0[:, 0, :4], x0[:, -1, :4]], -1)
+    one = t == 1                                 # level t - 1 = 0: the pair is clean
+    assert one.any() and torch.equal(pair_t[one], pair0[one])
+    # the plan's start (first segments) / goal (last segments) stay clean and are inpainted
+    first = cond.mask[:, 0, 0]
+    assert first.any() and torch.equal(pair_t[first, :4], pair0[first, :4])
+    assert not torch.equal(pair_t[~one & ~first, :4], pair0[~one & ~first, :4])
+
+
+# ------------------------------------------------------------------------------ planners
+def _check_plan(p, planner):
+    assert p.states.shape == (L, 4) and p.actions.shape == (L, 2) and p.subgoals.shape == (K, 4)
+    assert np.isfinite(p.states).all() and np.isfinite(p.subgoals).all()
+    np.testing.assert_allclose(p.states[0], OBS, atol=1e-5)
+    np.testing.assert_allclose(p.states[-1], [GOAL[0], GOAL[1], 0, 0], atol=1e-5)
+    np.testing.assert_allclose(p.subgoals[0], OBS, atol=1e-5)
+    np.testing.assert_allclose(p.subgoals[-1], [GOAL[0], GOAL[1], 0, 0], atol=1e-5)
+
+
+def test_bhd_plans(planners):
+    b, _ = planners
+    p = b.plan(OBS, GOAL, seed=0, return_frames=True)
+    _check_plan(p, b)
+    # BHD inpaints every subgoal into the segments: the joined plan passes exactly through them
+    np.testing.assert_allclose(p.states[p.info["subgoal_index"]], p.subgoals, atol=1e-5)
+    assert p.info["rounds"] == 2 * T and p.info["classifier_calls"] == T
+    assert p.info["subgoal_frames"].shape == (T + 1, K, 4) and p.info["frames"].shape == (T + 1, L, 6)
+    np.testing.assert_array_equal(p.states, b.plan(OBS, GOAL, seed=0).states)
+    assert not np.array_equal(p.states, b.plan(OBS, GOAL, seed=1).states)
+
+
+@pytest.mark.parametrize("mode", ["async", "sync"])
+def test_chd_plans(planners, mode):
+    _, c = planners
+    c = c.with_options(schedule_mode=mode)
+    p = c.plan(OBS, GOAL, seed=0, return_frames=True)
+    _check_plan(p, c)
+    assert p.info["rounds"] == (T + 1 if mode == "async" else 2 * T)
+    assert p.info["subgoal_frames"].shape == (T + 1, K, 4)
+    assert p.info["segment_frames"].shape == (T + 1, K - 1, h, 6)
+    np.testing.assert_array_equal(p.states, c.plan(OBS, GOAL, seed=0).states)
+    assert not np.array_equal(p.states, c.plan(OBS, GOAL, seed=1).states)
+
+
+def test_sync_and_async_are_the_same_chain_without_a_classifier(planners):
+    _, c = planners
+    c0 = c.with_options(classifier="none")
+    sync = c0.with_options(schedule_mode="sync").plan(OBS, GOAL, seed=3)
+    serial = c0.with_options(parallel="serial").plan(OBS, GOAL, seed=3)
+    threads = c0.with_options(parallel="threads").plan(OBS, GOAL, seed=3)
+    np.testing.assert_array_equal(sync.states, serial.states)
+    np.testing.assert_array_equal(sync.subgoals, serial.subgoals)
+    np.testing.assert_allclose(threads.states, serial.states, atol=1e-5)
+    eager = c0.with_options(trace=False, parallel="serial").plan(OBS, GOAL, seed=3)
+    np.testing.assert_allclose(eager.states, serial.states, atol=1e-5)
+
+
+def test_chd_with_pair_inpainting_joins_segments_exactly(cache):
+    c = chdlite.train(chdlite.configs.get("chd-umaze", **TINY, ll_subgoal_input="cond+inpaint"), progress=False)
+    assert c.payloads["ll"]["config"]["conditioning"] == "noisy_subgoals+endpoints"
+    for mode in ("async", "sync"):
+        p = c.with_options(schedule_mode=mode).plan(OBS, GOAL, seed=0)
+        _check_plan(p, c)
+        np.testing.assert_allclose(p.states[p.info["subgoal_index"]], p.subgoals, atol=1e-5)
+
+
+def test_chd_hl_x0_reuses_the_bhd_ll(planners):
+    b, _ = planners
+    c = chdlite.train(chdlite.configs.get("chd-umaze", **TINY, ll_subgoal_input="hl_x0"), progress=False)
+    assert c.payloads["ll"]["path"] == b.payloads["ll"]["path"] and c.payloads["ll"]["from_cache"]
+    c0 = c.with_options(classifier="none")
+    a = c0.with_options(parallel="serial").plan(OBS, GOAL, seed=2)
+    s = c0.with_options(schedule_mode="sync").plan(OBS, GOAL, seed=2)
+    np.testing.assert_array_equal(a.states, s.states)
+    _check_plan(a, c)
+    np.testing.assert_allclose(a.states[a.info["subgoal_index"]], a.subgoals, atol=1e-5)
+
+
+def test_round_halves_really_run_concurrently():
+    import time
+
+    def nap():
+        time.sleep(0.15)          # releases the GIL, like a traced network or a torch op
+        return threading.get_ident()
+
+    pair = H.Concurrent("threads")
+    pair(nap, nap)                # start the worker
+    t0 = time.perf_counter()
+    a, b = pair(nap, nap)
+    assert time.perf_counter() - t0 < 0.25 and a != b
+    t0 = time.perf_counter()
+    a, b = H.Concurrent("serial")(nap, nap)
+    assert time.perf_counter() - t0 >= 0.3 and a == b
+    before = torch.get_num_threads()
+    with H.Concurrent("threads", intra_op_threads=1).session():
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    pair.close()
+
+
+class ToySegment(nn.Module):
+    """log p = mean x of the segment plus the x of its two subgoals (normalised units)."""
+
+    def forward(self, x, t, cond):
+        return x[:, :, 0].mean(1) + cond[:, 0] + cond[:, 4]
+
+
+class ToyHL(nn.Module):
+    def forward(self, x, t, cond=None):
+        return x[:, :, 0].mean(1)
+
+
+def _with_toy(planner, **kw):
+    p = planner.with_options(**kw)
+    p.classifiers = {"segment": ToySegment(), "hl": ToyHL()}
+    return p
+
+
+def test_guidance_raises_the_toy_classifier(planners):
+    b, c = planners
+    seeds = range(3)
+
+    def seg_x(p):   # the toy's value on the final segments: their mean x (env units)
+        return p.info["segment_frames"][-1, :, :, 0].mean()
+
+    for mode in ("async", "sync"):
+        free = [seg_x(_with_toy(c, classifier="none", schedule_mode=mode).plan(OBS, GOAL, s, True)) for s in seeds]
+        ll = [seg_x(_with_toy(c, classifier="segment", lambda_x=3.0, lambda_g=0.0,
+                              schedule_mode=mode).plan(OBS, GOAL, s, True)) for s in seeds]
+        assert np.mean(ll) > np.mean(free) + 0.05, mode
+        # LL -> HL feedback alone (lambda_x = 0) moves the inner subgoal
+        free_g = [_with_toy(c, classifier="none", schedule_mode=mode).plan(OBS, GOAL, s).subgoals[1, 0] for s in seeds]
+        fb_g = [_with_toy(c, classifier="segment", lambda_x=0.0, lambda_g=3.0,
+                          schedule_mode=mode).plan(OBS, GOAL, s).subgoals[1, 0] for s in seeds]
+        assert np.mean(fb_g) > np.mean(free_g) + 0.05, mode
+    # BHD's HL classifier moves its subgoals
+    free = [_with_toy(b, classifier="none").plan(OBS, GOAL, s).subgoals[1, 0] for s in seeds]
+    guided = [_with_toy(b, classifier="hl", lambda_g=3.0).plan(OBS, GOAL, s).subgoals[1, 0] for s in seeds]
+    assert np.mean(guided) > np.mean(free) + 0.05
+
+
+def test_ablations_do_not_retrain(planners):
+    b, c = planners
+    assert c.payloads["hl"]["path"] == b.payloads["hl"]["path"]          # one HL serves both
+    cfg = dataclasses.replace(c.cfg, lambda_g=0.0, lambda_x=0.5, schedule_mode="sync", t_max=2, parallel="serial")
+    again = chdlite.train(cfg, progress=False)
+    assert all(p["from_cache"] for p in again.payloads.values())
+    assert not np.array_equal(again.plan(OBS, GOAL, 0).states, c.plan(OBS, GOAL, 0).states)
+    # a classifier mode not trained yet trains that classifier only
+    traj = c.with_options(classifier="trajectory")
+    assert traj.payloads["classifier-trajectory"]["path"] != c.payloads["classifier-segment"]["path"]
+    p = traj.plan(OBS, GOAL, seed=0)
+    _check_plan(p, traj)
+    again = chdlite.train(dataclasses.replace(c.cfg, classifier="trajectory"), progress=False)
+    assert all(p["from_cache"] for p in again.payloads.values())
+    hl_only = c.with_options(classifier="hl").plan(OBS, GOAL, seed=0)
+    assert hl_only.info["rounds"] == T + 1 and hl_only.info["classifier_calls"] == T
+
+
+def test_bad_inputs_are_clear_errors(planners):
+    b, c = planners
+    for planner in (b, c):
+        with pytest.raises(ValueError, match="obs"):
+            planner.plan(np.zeros(3), GOAL)
+        with pytest.raises(ValueError, match="goal_xy"):
+            planner.plan(OBS, np.array([np.nan, 1.0]))
+    with pytest.raises(ValueError, match="classifier mode"):
+        chdlite.configs.get("chd-umaze", classifier="segmentwise")
+    with pytest.raises(ValueError, match="classifier"):
+        chdlite.configs.get("bhd-umaze", classifier="segment")
+    with pytest.raises(ValueError, match="schedule_mode"):
+        chdlite.configs.get("chd-umaze", schedule_mode="parallel")
+    with pytest.raises(TypeError, match="sampling fields"):
+        c.with_options(h=16)
+    with pytest.raises(ValueError, match="kind"):
+        bhd.train(chdlite.configs.get("chd-umaze", **TINY), progress=False)
+
+
+def test_registered_configs_follow_the_paper():
+    for maze, k in (("umaze", 5), ("medium", 12), ("large", 16)):
+        for kind in ("bhd", "chd"):
+            for budget in ("default", "full"):
+                cfg = chdlite.configs.get(f"{kind}-{maze}", budget)
+                assert (cfg.kind, cfg.n_subgoals, cfg.h, cfg.n_diffusion_steps) == (kind, k, 32, 32)
+    cfg = chdlite.configs.get("chd-umaze")
+    # sampling fields stay out of every cache key
+    other = dataclasses.replace(cfg, lambda_g=0.0, schedule_mode="sync", classifier="trajectory", t_max=None)
+    assert other.hl_key() == cfg.hl_key() and other.ll_key() == cfg.ll_key()
+    assert other.classifier_key("segment") == cfg.classifier_key("segment")
+    assert cfg.ll_key() != chdlite.configs.get("bhd-umaze").ll_key()

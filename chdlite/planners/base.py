@@ -42,6 +42,18 @@ class Plan:
         return int(self.states.shape[0])
 
 
+def check_plan_inputs(obs, goal_xy):
+    """Validate a plan request, shared by every planner: obs (4,) = (x, y, vx, vy), goal_xy (2,),
+    both finite. Returns them as float64 arrays."""
+    obs = np.asarray(obs, dtype=np.float64)
+    goal_xy = np.asarray(goal_xy, dtype=np.float64)
+    if obs.shape != (4,) or not np.isfinite(obs).all():
+        raise ValueError(f"obs must be a finite [x, y, vx, vy] vector of shape (4,), got shape {obs.shape}")
+    if goal_xy.shape != (2,) or not np.isfinite(goal_xy).all():
+        raise ValueError(f"goal_xy must be a finite (2,) vector, got shape {goal_xy.shape}")
+    return obs, goal_xy
+
+
 class Planner(Protocol):
     """Anything with ``plan(obs, goal_xy, seed) -> Plan`` can be evaluated."""
 

@@ -17,7 +17,7 @@ from chdlite.configs import DiffuserConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.guidance import Inpaint
 from chdlite.nets import TemporalUnet
-from chdlite.planners.base import Plan
+from chdlite.planners.base import Plan, check_plan_inputs
 from chdlite.training import cached, fit, seed_everything
 
 STATE_DIM, ACTION_DIM = 4, 2
@@ -91,12 +91,7 @@ class DiffuserPlanner:
         return make_denoiser(self.net, self.cfg, cond)
 
     def condition_for(self, obs, goal_xy, batch: int = 1) -> Inpaint:
-        obs = np.asarray(obs, dtype=np.float64)
-        goal_xy = np.asarray(goal_xy, dtype=np.float64)
-        if obs.shape != (4,) or not np.isfinite(obs).all():
-            raise ValueError(f"obs must be a finite [x, y, vx, vy] vector of shape (4,), got {obs.shape}")
-        if goal_xy.shape != (2,) or not np.isfinite(goal_xy).all():
-            raise ValueError(f"goal_xy must be a finite (2,) vector, got shape {goal_xy.shape}")
+        obs, goal_xy = check_plan_inputs(obs, goal_xy)
         goal_state = np.array([goal_xy[0], goal_xy[1], 0.0, 0.0])
         states = state_normalizer(self.normalizer)
         s0 = states.normalize(obs[None])

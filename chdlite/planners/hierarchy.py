@@ -32,7 +32,7 @@ from chdlite.configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.guidance import Inpaint
 from chdlite.nets import MLPValue, TemporalUnet, ValueNet
-from chdlite.planners.base import Plan
+from chdlite.planners.base import Plan, check_plan_inputs
 from chdlite.planners.diffuser import STATE_DIM, TRANSITION_DIM, state_normalizer, transitions
 from chdlite.training import cached, fit, seed_everything
 
@@ -169,17 +169,6 @@ class Noise:
         z_g = torch.randn((T + 1, 1, K, STATE_DIM), generator=g)
         z_x = torch.randn((T + 1, N, h, TRANSITION_DIM), generator=g)
         return cls(*(v.to(device) for v in (g_T, x_T, z_g, z_x)))
-
-
-def check_inputs(obs, goal_xy) -> Tuple[np.ndarray, np.ndarray]:
-    """Validate a plan request: obs (4,) = (x, y, vx, vy), goal_xy (2,), both finite."""
-    obs = np.asarray(obs, dtype=np.float64)
-    goal_xy = np.asarray(goal_xy, dtype=np.float64)
-    if obs.shape != (4,) or not np.isfinite(obs).all():
-        raise ValueError(f"obs must be a finite [x, y, vx, vy] vector of shape (4,), got shape {obs.shape}")
-    if goal_xy.shape != (2,) or not np.isfinite(goal_xy).all():
-        raise ValueError(f"goal_xy must be a finite (2,) vector, got shape {goal_xy.shape}")
-    return obs, goal_xy
 
 
 # ----------------------------------------------------------------------------- concurrency
@@ -530,7 +519,7 @@ class HierPlanner:
         return self._traced["ll"]
 
     def _endpoints(self, obs, goal_xy) -> Tuple[Tensor, Tensor]:
-        obs, goal_xy = check_inputs(obs, goal_xy)
+        obs, goal_xy = check_plan_inputs(obs, goal_xy)
         s0 = self.states.normalize(obs[None])
         sg = self.states.normalize(np.array([[goal_xy[0], goal_xy[1], 0.0, 0.0]]))
         f = lambda a: torch.as_tensor(a, dtype=torch.float32, device=self.device)

@@ -23,7 +23,7 @@ from chdlite.configs import JDMConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.guidance import Inpaint
 from chdlite.nets import MLPDenoiser, TemporalUnet
-from chdlite.planners.base import Plan
+from chdlite.planners.base import Plan, check_plan_inputs
 from chdlite.planners.diffuser import (STATE_DIM, TRANSITION_DIM, endpoint_condition, state_normalizer,
                                       training_data)
 from chdlite.training import cached, fit, seed_everything
@@ -60,10 +60,7 @@ class JDMPlanner:
 
     @torch.no_grad()
     def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False) -> Plan:
-        obs = np.asarray(obs, dtype=np.float64)
-        goal_xy = np.asarray(goal_xy, dtype=np.float64)
-        if obs.shape != (4,) or goal_xy.shape != (2,):
-            raise ValueError(f"obs must have shape (4,) and goal_xy (2,), got {obs.shape} and {goal_xy.shape}")
+        obs, goal_xy = check_plan_inputs(obs, goal_xy)
         g = torch.Generator().manual_seed(int(seed))
         cfg, d = self.cfg, self.diffusion
         states = state_normalizer(self.normalizer)

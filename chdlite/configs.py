@@ -402,6 +402,10 @@ class HierConfig:
 def _hier(kind: str, maze: str, budget: str) -> HierConfig:
     K = HIER_SUBGOALS[maze]
     classifier = "hl" if kind == "bhd" else "segment"
+    # CHD's LL reads the HL's current clean estimate (inpainted), not the paper's noisy pair:
+    # trained as L_Diff prescribes, the "cond" LL learns to ignore its pair (chapter 5 measures
+    # it) and its segments miss their subgoals; ll_subgoal_input="cond" is the faithful variant.
+    ll_input = {"ll_subgoal_input": "hl_x0"} if kind == "chd" else {}
     if budget == "full":
         # Table 5: HL horizon 5/12/16 subgoals, LL horizon 32 (interval 31), 32 diffusion steps
         # at both levels; Diffuser-size U-Nets (32 x (1, 4, 8)) and a D4RL-size stream.
@@ -410,12 +414,12 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
                           hl_dim=32, hl_dim_mults=(1, 2, 4), ll_dim=32, ll_dim_mults=(1, 4, 8),
                           cls_dim=32, cls_dim_mults=(1, 2, 4), batch_size=32, ll_batch_size=256,
                           cls_batch_size=256, train_steps=100_000, cls_train_steps=50_000,
-                          ll_endpoint_cond=False, classifier=classifier)
+                          ll_endpoint_cond=False, classifier=classifier, **ll_input)
     # CPU-sized, after the chapter-3 Diffuser recipe (lr 1e-3 with warm-up, endpoints also as a
     # cond vector): a starting point that the chapters tune
     return HierConfig(name=f"{kind}-{maze}", budget=budget, kind=kind, data=DataConfig(maze=maze),
                       n_subgoals=K, classifier=classifier, lr=1e-3, lr_warmup=200, train_steps=1500,
-                      cls_train_steps=1000, ll_batch_size=32)
+                      cls_train_steps=1000, ll_batch_size=32, **ll_input)
 
 
 for _m in ("umaze", "medium", "large"):

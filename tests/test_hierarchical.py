@@ -290,4 +290,7 @@ def test_registered_configs_follow_the_paper():
     other = dataclasses.replace(cfg, lambda_g=0.0, schedule_mode="sync", classifier="trajectory", t_max=None)
     assert other.hl_key() == cfg.hl_key() and other.ll_key() == cfg.ll_key()
     assert other.classifier_key("segment") == cfg.classifier_key("segment")
-    assert cfg.ll_key() != chdlite.configs.get("bhd-umaze").ll_key()
+    # the default CHD LL ("hl_x0") is BHD's LL: one checkpoint; the paper's "cond" LL is its own model
+    assert cfg.ll_subgoal_input == "hl_x0"
+    assert cfg.ll_key() == chdlite.configs.get("bhd-umaze").ll_key()
+    assert chdlite.configs.get("chd-umaze", ll_subgoal_input="cond").ll_key() != cfg.ll_key()

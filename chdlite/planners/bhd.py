@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from typing import Optional
 
+import numpy as np
 import torch
 
 from chdlite.configs import HierConfig
@@ -53,10 +54,15 @@ class BHDPlanner(H.HierPlanner):
                           t_stopgrad=c.t_stopgrad, t_max=c.t_max, condition=cond_g)
 
     @torch.no_grad()
-    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False) -> Plan:
+    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False,
+             subgoals: Optional[np.ndarray] = None) -> Plan:
         """One BHD plan from ``obs`` (x, y, vx, vy) to ``goal_xy``. With ``return_frames``, ``info``
         holds ``subgoal_frames`` [T+1, K, 4] (tau^g_T..tau^g_0) and ``frames`` [T+1, L, 6] (the
-        joined LL chain; its first frame is pure noise with the subgoals inpainted)."""
+        joined LL chain; its first frame is pure noise with the subgoals inpainted).
+
+        ``subgoals`` [K, 4] (env units) skips the HL stage and fills the segments between these
+        subgoals instead (BHD's LL never moves them: the experiment of chapter 4). Their first
+        and last rows must be the start state and (goal, zero velocity)."""
         c, d = self.cfg, self.diffusion
         hl, ll = self.hl_net(), self.ll_net()          # traced once, outside the timing
         t0 = time.perf_counter()
@@ -64,14 +70,19 @@ class BHDPlanner(H.HierPlanner):
         z = self._noise(seed)
         cond_g, _ = self.conditions(s0, sg)
         guide = self.hl_guide(cond_g)
-        tau_g = cond_g(z.g_T)
-        frames_g = [tau_g]
-        for t in range(d.T, 0, -1):                          # rounds 1..T: the HL chain
-            tt = self._t(t, 1)
-            post = d.p_mean_variance(hl(tau_g, tt), tau_g, tt)
-            mean = post.mean if guide is None else guide(post.mean, H.guidance_var(post), tt)
-            tau_g = cond_g(d.add_noise(mean, post.log_var, tt, noise=z.z_g[t]))
-            frames_g.append(tau_g)
+        if subgoals is not None:
+            tau_g = self._given_subgoals(subgoals, s0, sg)
+            frames_g = [tau_g]
+            guide = None
+        else:
+            tau_g = cond_g(z.g_T)
+            frames_g = [tau_g]
+            for t in range(d.T, 0, -1):                          # rounds 1..T: the HL chain
+                tt = self._t(t, 1)
+                post = d.p_mean_variance(hl(tau_g, tt), tau_g, tt)
+                mean = post.mean if guide is None else guide(post.mean, H.guidance_var(post), tt)
+                tau_g = cond_g(d.add_noise(mean, post.log_var, tt, noise=z.z_g[t]))
+                frames_g.append(tau_g)
         t_hl = time.perf_counter() - t0
         # the subgoals are final: every segment is a Diffuser inpainting problem between two of them
         cond_x = H.on_device(H.segment_endpoint_condition(tau_g, c.h), self.device)
@@ -83,12 +94,30 @@ class BHDPlanner(H.HierPlanner):
             post = d.p_mean_variance(ll(tau_x, tt, *ll_cond), tau_x, tt)
             tau_x = cond_x(d.add_noise(post.mean, post.log_var, tt, noise=z.z_x[t]))
             frames_x.append(tau_x)
-        info = {"rounds": 2 * d.T, "hl_calls": d.T, "ll_calls": d.T,
+        n_hl = 0 if subgoals is not None else d.T
+        info = {"rounds": n_hl + d.T, "hl_calls": n_hl, "ll_calls": d.T,
                 "classifier_calls": 0 if guide is None else d.T * c.n_guide_steps,
                 "seconds": time.perf_counter() - t0, "hl_seconds": t_hl}
         if not return_frames:
             frames_g = frames_x = None
         return self._plan(tau_g, tau_x, info, frames_g, frames_x)
+
+    def _given_subgoals(self, subgoals, s0, sg):
+        """Validated user subgoals [K, 4] (env units) -> normalised tau^g_0 [1, K, 4]."""
+        K = self.cfg.n_subgoals
+        sub = np.asarray(subgoals, dtype=np.float64)
+        if sub.shape != (K, STATE_DIM):
+            raise ValueError(f"subgoals must have shape ({K}, {STATE_DIM}) for this config, got {sub.shape}")
+        if not np.all(np.isfinite(sub)):
+            raise ValueError("subgoals contain NaN or inf")
+        tau_g = torch.as_tensor(self.states.normalize(sub)[None], dtype=torch.float32, device=self.device)
+        for which, row, want in (("first", tau_g[0, 0], s0[0]), ("last", tau_g[0, -1], sg[0])):
+            if not torch.allclose(row, want, atol=1e-3):
+                expected = self.states.unnormalize(want[None].cpu().numpy())[0]
+                raise ValueError(f"the {which} subgoal must be {np.round(expected, 4).tolist()} (the plan's "
+                                 f"{'start state' if which == 'first' else 'goal with zero velocity'}), "
+                                 f"got {sub[0 if which == 'first' else -1].tolist()}")
+        return tau_g
 
     @classmethod
     def from_checkpoint(cls, cfg: HierConfig, payloads: dict, use_ema: bool = True, device="cpu") -> "BHDPlanner":

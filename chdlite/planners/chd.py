@@ -25,17 +25,20 @@ a round run concurrently) or the synchronous chain (``"sync"``, 2T rounds) for c
 
 How the subgoals reach the LL (``HierConfig.ll_subgoal_input``, a model field):
 
-* ``"cond"`` (default, the paper's eps_theta_x(g_{t-1,i}, tau^x_{t,i}, t)): the noisy pair as
-  the cond vector only.
+* ``"cond"`` (the paper's eps_theta_x(g_{t-1,i}, tau^x_{t,i}, t)): the noisy pair as the cond
+  vector only.
 * ``"cond+inpaint"``: also the pair at tau^x_t's own level written into the segment's endpoint
   states (replacement with the HL chain's noisy values, no loss there).
-* ``"hl_x0"`` (not the paper's): BHD's LL, inpainted with the HL's current clean estimate
-  x0_theta_g(tau^g_t) from the round before, so the async schedule is kept.
+* ``"hl_x0"`` (the registered configs' default; not the paper's): BHD's LL, inpainted with the
+  HL's current clean estimate x0_theta_g(tau^g_t) from the round before, so the async schedule,
+  the coupled classifier and the LL -> HL gradient are all kept.
 
-Measured on the U-maze at CPU budgets the first two fall far behind BHD even without guidance
-(the segments commit to a location long before the noisy subgoals do: a segment averages h
-noisy states, a subgoal is one; the HL step ignores tau^x by CHD's simplification, so it does
-not follow), while ``"hl_x0"`` matches BHD. See the chapter on CHD for the numbers.
+Why the default deviates (measured in chapter 5, ``cond_reliance`` / ``subgoal_adherence``):
+trained with L_Diff, the "cond" LL learns to believe its own noisy states about where a segment
+ends and to all but ignore the pair (the segment's endpoint states are noised like the pair, and
+its neighbours carry the same information, so the pair is redundant in training). At sampling
+the HL chain ignores tau^x (CHD's simplification), so the two drift apart and the segments miss
+their subgoals and each other; success falls far below BHD's even without guidance.
 """
 from __future__ import annotations
 
@@ -385,3 +388,84 @@ def train(cfg: HierConfig, retrain: bool = False, progress: bool = True) -> CHDP
         raise ValueError(f"chd.train needs a config of kind 'chd', got {cfg.kind!r}")
     payloads = H.load_payloads(cfg, "chd-ll", lambda: _train_ll(cfg, progress), retrain, progress)
     return CHDPlanner.from_checkpoint(cfg, payloads)
+
+
+# ----------------------------------------------------------------------------- diagnostics
+@torch.no_grad()
+def cond_reliance(planner: CHDPlanner, levels=None, n: int = 256, seed: int = 0) -> dict:
+    """Which input the LL believes about a segment's end: its own noisy states or its subgoal pair.
+
+    For each level t, segment inputs are built as in training (``ll_training_batch``) but with the
+    cond pair taken from ANOTHER window B while tau^x_t comes from window A. With A's end e_A
+    and B's end e_B (inner segment endpoints, normalised x, y) and the LL's predicted clean end
+    e_hat, the reliance is the projection
+        alpha_t = <e_hat - e_A, e_B - e_A> / |e_B - e_A|^2,
+    0 if the LL follows its own states, 1 if it follows the subgoal pair. Returns
+    {"levels": [...], "alpha": [...] (median over segments), "end_error": [...] (median
+    |e_hat - e_A| with the matching pair, in normalised units)}. Only for the ``"cond"`` LL."""
+    c, d = planner.cfg, planner.diffusion
+    if c.ll_subgoal_input != "cond":
+        raise ValueError(f"cond_reliance measures the 'cond' LL; this planner's LL reads {c.ll_subgoal_input!r}")
+    hd = H.HierData(c)
+    levels = list(range(1, d.T + 1, 3)) if levels is None else [int(v) for v in levels]
+    g = torch.Generator().manual_seed(seed)
+    out = {"levels": levels, "alpha": [], "end_error": []}
+    for t in levels:
+        if not 1 <= t <= d.T:
+            raise ValueError(f"LL levels are 1..{d.T}, got {t}")
+        s = hd.draw_starts(n, g)
+        i = torch.randint(0, c.n_segments - 1, (n,), generator=g)       # the end is an inner subgoal
+        xa = hd.segments(s, i)
+        xb = hd.segments(hd.draw_starts(n, g), i)
+        tt = torch.full((n,), t)
+        x_t = d.q_sample(xa, tt, generator=g)
+        start_clean = i == 0                                             # the plan's start stays clean
+        x_t[start_clean, 0, :STATE_DIM] = xa[start_clean, 0, :STATE_DIM]
+        pair = lambda x: torch.cat([x[:, 0, :STATE_DIM], x[:, -1, :STATE_DIM]], -1)
+        noise = torch.randn(n, 2 * STATE_DIM, generator=g)
+        pa, pb = (d.q_sample(pair(x), tt - 1, noise=noise) for x in (xa, xb))
+        x0_of = lambda cond: d.p_mean_variance(planner.ll(x_t, tt, cond), x_t, tt).x0[:, -1, :2]
+        e_a, e_b = xa[:, -1, :2], xb[:, -1, :2]
+        e_hat = x0_of(pb)
+        v = e_b - e_a
+        ok = v.norm(dim=-1) > 0.1                                        # windows that end apart
+        alpha = ((e_hat - e_a) * v).sum(-1)[ok] / (v * v).sum(-1)[ok]
+        out["alpha"].append(float(alpha.median()))
+        out["end_error"].append(float((x0_of(pa) - e_a).norm(dim=-1).median()))
+    return out
+
+
+@torch.no_grad()
+def subgoal_adherence(planner: CHDPlanner, n: int = 64, seed: int = 0, chain: str = "clean") -> dict:
+    """Run the LL chain ALONE between given demonstration subgoals and measure whether the
+    segments meet them: the subgoal chain is teacher-forced, either the clean tau^g_0 at every
+    level (``chain="clean"``) or a genuine forward-noised chain tau^g_0 -> tau^g_T
+    (``"forward"``, the marginals the LL was trained on).
+
+    Returns ``{"end_error": [n, N-1] distance (env units) of each inner segment end from its
+    subgoal, "junction_gap": [n, N-1] distance between segment i's last and segment i+1's
+    first state}``. For the inpainting LLs ("hl_x0" / "cond+inpaint") the inner endpoints are
+    written in, so use it for the ``"cond"`` LL."""
+    c, d = planner.cfg, planner.diffusion
+    if chain not in ("clean", "forward"):
+        raise ValueError(f"chain must be 'clean' or 'forward', got {chain!r}")
+    if c.ll_subgoal_input != "cond":
+        raise ValueError(f"subgoal_adherence measures the 'cond' LL; this planner's LL reads {c.ll_subgoal_input!r}")
+    hd = H.HierData(c)
+    g = torch.Generator().manual_seed(seed)
+    g0 = hd.windows(hd.draw_starts(n, g))[:, hd.sub_index, :STATE_DIM]
+    levels = [g0]
+    for t in range(1, d.T + 1):
+        levels.append(d.q_step(levels[-1], t, generator=g) if chain == "forward" else g0)
+    N, h = c.n_segments, c.h
+    cond_g = H.subgoal_condition(g0[:, 0], g0[:, -1], c.n_subgoals)
+    cond_x = H.plan_endpoint_condition(g0[:, 0], g0[:, -1], N, h)
+    x = cond_x(torch.randn(n * N, h, TRANSITION_DIM, generator=g))
+    for t in range(d.T, 0, -1):
+        tt = torch.full((n * N,), t)
+        post = d.p_mean_variance(planner.ll(x, tt, H.subgoal_pairs(cond_g(levels[t - 1]))), x, tt)
+        x = cond_x(d.add_noise(post.mean, post.log_var, tt, generator=g))
+    xs = torch.as_tensor(planner.normalizer.unnormalize(x.reshape(n, N, h, TRANSITION_DIM).numpy()))
+    sub = torch.as_tensor(planner.states.unnormalize(g0.numpy()))
+    return {"end_error": (xs[:, :-1, -1, :2] - sub[:, 1:-1, :2]).norm(dim=-1).numpy(),
+            "junction_gap": (xs[:, :-1, -1, :2] - xs[:, 1:, 0, :2]).norm(dim=-1).numpy()}

@@ -358,7 +358,7 @@ def train_hl(cfg: HierConfig, retrain: bool = False, progress: bool = True) -> d
 
 
 def noisy_classifier_inputs(cfg: HierConfig, d: GaussianDiffusion, hd: HierData, B: int, g: torch.Generator,
-                            mode: str):
+                            mode: str, level: Optional[int] = None):
     """One classifier training batch: (x, t, cond, target).
 
     Noise levels: t ~ U{0..T} (0 = clean, for the final LL step) and the subgoals and the
@@ -366,10 +366,10 @@ def noisy_classifier_inputs(cfg: HierConfig, d: GaussianDiffusion, hd: HierData,
     classifier is always evaluated where both levels sit at one level: (tau^g_t, mu_theta_x
     ~ tau^x_t) in an async round t, (tau^g_t, tau^x_t) and (tau^g_{t-1}, mu_x ~ tau^x_{t-1}) in a
     sync step; the integer it receives is that level. The known start and goal stay clean as
-    inpainting keeps them at sampling time.
+    inpainting keeps them at sampling time. ``level`` fixes t for the whole batch (evaluation).
     """
     s = hd.draw_starts(B, g)
-    t = torch.randint(0, d.T + 1, (B,), generator=g)
+    t = torch.randint(0, d.T + 1, (B,), generator=g) if level is None else torch.full((B,), int(level))
     R = torch.as_tensor(hd.rewards(s) * reward_scale(cfg))                    # [B, N]
     w = hd.windows(s)
     g0 = w[:, hd.sub_index, :STATE_DIM]
@@ -427,6 +427,43 @@ def train_classifier(cfg: HierConfig, mode: Optional[str] = None, retrain: bool 
     if key is None:
         return None
     return cached("hier-classifier", key, lambda: _train_classifier(cfg, key.mode, progress), retrain=retrain)
+
+
+@torch.no_grad()
+def classifier_accuracy(planner: "HierPlanner", mode: Optional[str] = None, levels=None, n: int = 1024,
+                        data_seed: int = 12345, seed: int = 0) -> Dict[int, float]:
+    """Held-out R^2 of a trained classifier against the noise level: {t: R^2}.
+
+    The inputs are drawn as in training (``noisy_classifier_inputs`` at a fixed level t) from a
+    fresh demonstration stream (``data_seed``, not the training data); R^2 = 1 - SSE / SST of
+    the predicted (scaled) reward of the segment (``"segment"``) or window (``"hl"``,
+    ``"trajectory"``). ``levels`` default: 0, 4, ..., T."""
+    import dataclasses
+
+    cfg = planner.cfg
+    mode = mode or cfg.classifier
+    if mode not in planner.classifiers:
+        raise ValueError(f"classifier {mode!r} is not loaded in this planner (loaded: {sorted(planner.classifiers)})")
+    if n < 2:
+        raise ValueError(f"n must be at least 2 to compute R^2, got {n}")
+    held_out = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, seed=data_seed))
+    hd = HierData(held_out)
+    hd.normalizer = planner.normalizer           # the trained model's scaling, not a refit
+    hd.stream = torch.as_tensor(planner.normalizer.normalize(hd.raw), dtype=torch.float32)
+    d = build_diffusion(cfg)
+    net = planner.classifiers[mode].cpu()
+    levels = list(range(0, d.T + 1, 4)) if levels is None else [int(v) for v in levels]
+    out = {}
+    for t in levels:
+        if not 0 <= t <= d.T:
+            raise ValueError(f"noise level {t} outside 0..{d.T}")
+        g = torch.Generator().manual_seed(seed + t)
+        x, tt, cond, target = noisy_classifier_inputs(cfg, d, hd, n, g, mode, level=t)
+        pred = net(x, tt, cond).double()
+        target = target.double()
+        out[t] = float(1.0 - ((pred - target) ** 2).sum() / ((target - target.mean()) ** 2).sum())
+    net.to(planner.device)
+    return out
 
 
 def load_module(module: nn.Module, payload: dict, name: str, use_ema: bool = True) -> nn.Module:

@@ -1,0 +1,58 @@
+"""The paper's reported numbers, in one place, for the chapters to show beside ours.
+
+Transcribed from ``shared/paper/chd_paper.tex`` (CoRL 2025). Each value is (mean, +-) as
+printed; the paper does not say whether its +- is a standard deviation or a standard error
+(the project's notes lean to standard error). Nothing here is used in any computation.
+"""
+from __future__ import annotations
+
+#: Fig. 3 (right), D4RL-normalised reward, 150 seeds: MAZE2D[task][maze][method] = (mean, pm).
+MAZE_RESULTS = {
+    "maze2d": {
+        "umaze": {"diffuser": (113.9, 3.1), "dd": (116.2, 2.7), "bhd": (118.5, 5.4), "hmdi": (120.1, 2.5),
+                  "shd": (128.4, 3.6), "chd": (142.8, 2.9)},
+        "medium": {"diffuser": (121.5, 2.7), "dd": (122.3, 2.1), "bhd": (127.1, 5.3), "hmdi": (121.8, 1.6),
+                   "shd": (135.6, 3.0), "chd": (149.3, 3.3)},
+        "large": {"diffuser": (123.0, 6.4), "dd": (125.9, 1.6), "bhd": (129.0, 8.5), "hmdi": (128.6, 2.9),
+                  "shd": (155.8, 2.5), "chd": (179.1, 4.7)},
+    },
+    "multi2d": {
+        "umaze": {"diffuser": (128.9, 1.8), "dd": (128.2, 2.1), "bhd": (145.0, 2.8), "hmdi": (131.3, 1.8),
+                  "shd": (144.1, 1.2), "chd": (149.5, 2.3)},
+        "medium": {"diffuser": (127.2, 3.4), "dd": (127.2, 3.4), "bhd": (130.3, 4.7), "hmdi": (131.6, 1.9),
+                   "shd": (140.2, 1.6), "chd": (159.9, 4.1)},
+        "large": {"diffuser": (132.1, 5.8), "dd": (130.5, 4.2), "bhd": (150.8, 6.0), "hmdi": (135.4, 2.2),
+                  "shd": (165.5, 0.6), "chd": (187.4, 4.8)},
+    },
+}
+
+#: Table 3 (ablations), averages over U-maze, Medium and Large (maze rows, 150 trials each).
+#: Keys: "none" = w/o classifier, "hl" = HL classifier only, "trajectory" = w/o segment-wise.
+ABLATIONS = {
+    "maze2d": {"none": (122.5, 6.3), "hl": (138.1, 3.4), "trajectory": (142.1, 4.5), "chd": (157.1, 3.6)},
+    "multi2d": {"none": (142.4, 4.8), "hl": (146.9, 5.0), "trajectory": (152.2, 5.3), "chd": (165.6, 3.7)},
+}
+
+#: Table 4, maze navigation, 8x RTX A5000: training hours to convergence, seconds per plan.
+TIMES = {
+    "train_hours": {"diffuser": 15.0, "bhd": 5.0, "chd": 5.2},
+    "sample_seconds": {"diffuser": 1.51, "bhd": 0.95, "chd": 0.54},
+}
+
+#: Table 5, maze hyperparameters: subgoals K, LL horizon h, flat horizon, diffusion steps.
+MAZE_HYPERPARAMETERS = {
+    "umaze": {"episode": 300, "K": 5, "h": 32, "flat_horizon": 120, "T_flat": 64, "T_hier": 32},
+    "medium": {"episode": 600, "K": 12, "h": 32, "flat_horizon": 320, "T_flat": 256, "T_hier": 32},
+    "large": {"episode": 800, "K": 16, "h": 32, "flat_horizon": 448, "T_flat": 256, "T_hier": 32},
+}
+
+
+def maze_score(method: str, maze: str, task: str = "maze2d"):
+    """(mean, pm) of the paper's Fig. 3 for ``method`` on ``maze``; a clear error for unknown keys."""
+    if task not in MAZE_RESULTS:
+        raise KeyError(f"unknown task {task!r}; the paper reports {sorted(MAZE_RESULTS)}")
+    if maze not in MAZE_RESULTS[task]:
+        raise KeyError(f"unknown maze {maze!r}; the paper reports {sorted(MAZE_RESULTS[task])}")
+    if method not in MAZE_RESULTS[task][maze]:
+        raise KeyError(f"the paper reports no {method!r} on {maze}; it has {sorted(MAZE_RESULTS[task][maze])}")
+    return MAZE_RESULTS[task][maze][method]

@@ -238,6 +238,7 @@ class ClassifierTrainConfig:
     schedule: str
     mode: str
     reward_threshold: float
+    goal_input: bool
     dim: int
     dim_mults: Tuple[int, ...]
     hidden: int
@@ -295,6 +296,7 @@ class HierConfig:
     ll_dim_mults: Tuple[int, ...] = (1, 2, 4)
     ll_subgoal_input: str = "cond"   # CHD: "cond" | "cond+inpaint" | "hl_x0" (see the docstring)
     ll_endpoint_cond: bool = True    # BHD's LL also reads its two clean endpoints as the cond vector
+    cls_goal_input: bool = True      # the segment classifier also reads the plan's goal g_K (see hierarchy)
     cls_dim: int = 16
     cls_dim_mults: Tuple[int, ...] = (1, 2, 4)
     cls_hidden: int = 256
@@ -392,7 +394,8 @@ class HierConfig:
             return None
         return ClassifierTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
                                      n_diffusion_steps=self.n_diffusion_steps, schedule=self.schedule,
-                                     mode=mode, reward_threshold=self.reward_threshold, dim=self.cls_dim,
+                                     mode=mode, reward_threshold=self.reward_threshold,
+                                     goal_input=bool(self.cls_goal_input) and mode == "segment", dim=self.cls_dim,
                                      dim_mults=tuple(self.cls_dim_mults), hidden=self.cls_hidden,
                                      batch_size=self.cls_batch_size, lr=self.lr,
                                      train_steps=self.cls_train_steps, ema_decay=self.ema_decay,
@@ -419,7 +422,7 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
     # cond vector): a starting point that the chapters tune
     return HierConfig(name=f"{kind}-{maze}", budget=budget, kind=kind, data=DataConfig(maze=maze),
                       n_subgoals=K, classifier=classifier, lr=1e-3, lr_warmup=200, train_steps=1500,
-                      cls_train_steps=1000, ll_batch_size=32, **ll_input)
+                      cls_train_steps=3000, ll_batch_size=32, **ll_input)
 
 
 for _m in ("umaze", "medium", "large"):

@@ -130,7 +130,8 @@ class CHDPlanner(H.HierPlanner):
         """log p_phi(O_{1:N} = 1 | tau^g_s, tau^x_s) up to a constant, [1].
 
         ``"segment"``: sum_i p_phi(g_{s,i}, tau^x_{s,i}, s), Eq. (chd classifier segment), one
-        network over the N segments as a batch, each with its subgoal pair as cond.
+        network over the N segments as a batch, each with its subgoal pair (and, with
+        ``cls_goal_input``, the plan's goal) as cond.
         ``"trajectory"``: one network over the N segments concatenated, cond = all subgoals.
         The classifier was trained on (subgoals, segments) noised to the same level s."""
         c = self.cfg
@@ -138,7 +139,7 @@ class CHDPlanner(H.HierPlanner):
         tau_g = self._cond_g(tau_g)
         tau_x = self._cond_x(tau_x)
         if c.classifier == "segment":
-            v = net(tau_x, self._t(s, tau_x.shape[0]), H.subgoal_pairs(tau_g))
+            v = net(tau_x, self._t(s, tau_x.shape[0]), H.segment_classifier_cond(tau_g, c.cls_goal_input))
             return unit * v.reshape(-1, c.n_segments).sum(1)
         x = tau_x.reshape(-1, c.n_segments * c.h, TRANSITION_DIM)
         return unit * net(x, self._t(s, x.shape[0]), tau_g.flatten(1))

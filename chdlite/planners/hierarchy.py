@@ -80,13 +80,17 @@ def build_classifier(cfg: HierConfig, mode: str) -> nn.Module:
     * ``"hl"``: MLPValue over tau^g_t [B, K, 4] -> [B], the window's total reward (BHD's p(O | tau^g)).
     * ``"segment"``: ValueNet over one segment tau^x_{t,i} [B, h, 6] with cond = its noisy
       subgoal pair [B, 8] -> [B], the segment's reward (CHD's p_phi(O_i | g_{t,i}, tau^x_{t,i})).
+      With ``cfg.cls_goal_input`` the cond also holds the plan's goal g_K (clean, inpainted),
+      [B, 12]: a segment's reward counts its steps before the *goal* is reached, which its own
+      states and subgoal pair cannot tell (held-out R^2 ~0.1 without it, chapter 5).
     * ``"trajectory"``: ValueNet over all N segments concatenated in time [B, N h, 6] with cond =
       the flat subgoals [B, 4K] -> [B], the total reward (the "w/o segment-wise" ablation).
     """
     if mode == "hl":
         return MLPValue(cfg.n_subgoals, STATE_DIM, hidden=cfg.cls_hidden, depth=2)
     if mode == "segment":
-        return ValueNet(cfg.h, TRANSITION_DIM, dim=cfg.cls_dim, dim_mults=cfg.cls_dim_mults, cond_dim=PAIR_DIM)
+        cond_dim = PAIR_DIM + (STATE_DIM if cfg.cls_goal_input else 0)
+        return ValueNet(cfg.h, TRANSITION_DIM, dim=cfg.cls_dim, dim_mults=cfg.cls_dim_mults, cond_dim=cond_dim)
     if mode == "trajectory":
         return ValueNet(cfg.n_segments * cfg.h, TRANSITION_DIM, dim=cfg.cls_dim, dim_mults=cfg.cls_dim_mults,
                         cond_dim=cfg.n_subgoals * STATE_DIM)
@@ -97,6 +101,16 @@ def build_classifier(cfg: HierConfig, mode: str) -> nn.Module:
 def subgoal_pairs(tau_g: Tensor) -> Tensor:
     """(g_i, g_{i+1}) for every segment: [B, K, 4] -> [B * N, 8] (plan-major, then segment)."""
     return torch.cat([tau_g[:, :-1], tau_g[:, 1:]], dim=-1).reshape(-1, PAIR_DIM)
+
+
+def segment_classifier_cond(tau_g: Tensor, goal_input: bool) -> Tensor:
+    """The segment classifier's cond: each segment's pair (g_i, g_{i+1}), and with ``goal_input``
+    the plan's goal g_K after it: [B, K, 4] -> [B * N, 8] or [B * N, 12]."""
+    pairs = subgoal_pairs(tau_g)
+    if not goal_input:
+        return pairs
+    goal = tau_g[:, -1:].expand(-1, tau_g.shape[1] - 1, -1).reshape(-1, STATE_DIM)
+    return torch.cat([pairs, goal], dim=-1)
 
 
 def join_segments(tau_x: Tensor, n_segments: int) -> Tensor:
@@ -389,7 +403,8 @@ def noisy_classifier_inputs(cfg: HierConfig, d: GaussianDiffusion, hd: HierData,
     # the plan's start or goal
     i = torch.randint(0, cfg.n_segments, (B,), generator=g)
     x0 = hd.segments(s, i)
-    pairs = subgoal_pairs(g_t).reshape(B, cfg.n_segments, PAIR_DIM)[torch.arange(B), i]
+    cond = segment_classifier_cond(g_t, cfg.cls_goal_input)
+    pairs = cond.reshape(B, cfg.n_segments, cond.shape[-1])[torch.arange(B), i]
     x_t = d.q_sample(x0, t, generator=g)
     x_t = _clean_plan_endpoints(x_t, x0, i, cfg.n_segments)
     return x_t, t, pairs, R[torch.arange(B), i]

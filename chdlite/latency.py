@@ -1,0 +1,200 @@
+"""Plan latency of Diffuser, BHD and CHD with the same number of diffusion steps T (Table 4).
+
+Used by ``benchmarks/plan_latency.py`` (the command line) and chapter 6. All three planners use
+the same LL/flat network (a TemporalUnet of the hierarchical config's ``ll_dim`` x
+``ll_dim_mults``); the flat Diffuser plans the whole L = (K-1)(h-1)+1 steps in one piece. Each
+latency is the median over plans, the planners interleaved so that a change in the machine's
+load hits all alike. Latency does not depend on the weights, so untrained networks are the
+default (nothing is trained); ``trained=True`` uses the cached models.
+
+Why the CHD/BHD ratio depends on the two networks' costs: an async round runs one HL call and
+one LL call at the same time, so it costs about max(c_HL, c_LL), against c_HL + c_LL for a BHD
+step pair. With T steps the floor of CHD/BHD is (T+1) max(c_HL, c_LL) / (T (c_HL + c_LL)),
+0.516 at T = 32 only when the two costs are equal. :func:`balanced_hl_dim` finds the HL width
+whose call costs as much as the LL call, the situation of the paper's GPU, where both small
+U-Nets are bound by kernel launches rather than arithmetic.
+"""
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+
+import numpy as np
+import torch
+
+import chdlite
+from chdlite import data as data_lib
+from chdlite.envs.maps import get_layout
+from chdlite.planners import bhd, chd, diffuser
+from chdlite.planners import hierarchy as H
+
+
+def start_goal(maze: str):
+    """D4RL's fixed goal cell and the free cell farthest from it, as (obs [4], goal_xy [2])."""
+    layout = get_layout(maze)
+    goal = layout.cell_to_xy(layout.goal_cell)
+    far = max(layout.free_cells, key=lambda c: float(np.linalg.norm(layout.cell_to_xy(c) - goal)))
+    return np.array([*layout.cell_to_xy(far), 0.0, 0.0]), np.asarray(goal, dtype=np.float64)
+
+
+def _normalizer():
+    # a plausible maze range: untrained planners only need some scaling to plan
+    return data_lib.Normalizer(mins=[-6.0, -5.0, -5.0, -5.0, -1.0, -1.0], maxs=[6.0, 5.0, 5.0, 5.0, 1.0, 1.0])
+
+
+def untrained(cfg_flat, cfg_bhd, cfg_chd):
+    torch.manual_seed(0)
+    norm = _normalizer()
+    net, diff = diffuser.build(cfg_flat)
+    flat = diffuser.DiffuserPlanner(cfg_flat, net, diff, norm)
+    planners = {"flat": flat}
+    for kind, cfg, mod, cls in (("bhd", cfg_bhd, bhd, bhd.BHDPlanner), ("chd", cfg_chd, chd, chd.CHDPlanner)):
+        hl, ll, _ = mod.build(cfg)
+        classifiers = {m: H.build_classifier(cfg, m).eval() for m in ("hl", "segment", "trajectory")}
+        planners[kind] = cls(cfg, hl, ll, norm, classifiers)
+    return planners
+
+
+def trained(cfg_flat, cfg_bhd, cfg_chd):
+    return {"flat": chdlite.train(cfg_flat), "bhd": chdlite.train(cfg_bhd), "chd": chdlite.train(cfg_chd)}
+
+
+def time_rows(rows, obs, goal, n: int, warmup: int):
+    """Median plan latency of every row, the rows interleaved (one plan of each in turn) so that
+    a change in the machine's load hits all planners alike. Returns {key: (seconds, info)}."""
+    for _, planner, _ in rows:
+        for s in range(warmup):
+            planner.plan(obs, goal, seed=s)
+    ts = {key: [] for _, _, key in rows}
+    info = {}
+    for i in range(n):
+        for _, planner, key in rows:
+            t0 = time.perf_counter()
+            p = planner.plan(obs, goal, seed=100 + i)
+            ts[key].append(time.perf_counter() - t0)
+            info[key] = p.info
+    return {key: (statistics.median(v), info[key]) for key, v in ts.items()}
+
+
+def _median_call(fn, n=50):
+    for _ in range(5):
+        fn()
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def component_costs(planner_chd, planner_bhd):
+    """Median seconds of one HL call, one LL call (all N segments), one coupled classifier
+    gradient and one HL-classifier gradient, as the planners make them."""
+    c = planner_chd.cfg
+    dev = planner_chd.device
+    tau_g = torch.randn(1, c.n_subgoals, 4, device=dev)
+    tau_x = torch.randn(c.n_segments, c.h, 6, device=dev)
+    s0, sg = tau_g[:, 0], tau_g[:, -1]
+    planner_chd._cond_g, planner_chd._cond_x = planner_chd.conditions(s0, sg)
+    hl, ll, llb = planner_chd.hl_net(), planner_chd.ll_net(), planner_bhd.ll_net()
+    t1, tN = planner_chd._t(5, 1), planner_chd._t(5, c.n_segments)
+    pairs = H.subgoal_pairs(tau_g)
+    hl_cls = planner_bhd.classifiers["hl"]
+
+    def hl_grad():
+        with torch.enable_grad():
+            x = tau_g.clone().requires_grad_(True)
+            torch.autograd.grad(hl_cls(x, t1).sum(), x)
+
+    cond = lambda planner: (pairs,) if planner.ll.embed.cond_dim else ()
+    with torch.no_grad():
+        out = {"HL call": _median_call(lambda: hl(tau_g, t1)),
+               "LL call (CHD)": _median_call(lambda: ll(tau_x, tN, *cond(planner_chd))),
+               "LL call (BHD)": _median_call(lambda: llb(tau_x, tN, *cond(planner_bhd))),
+               "segment classifier grad": _median_call(lambda: planner_chd.coupled_gradients(tau_g, tau_x, 5)),
+               "HL classifier grad": _median_call(hl_grad)}
+    return out
+
+
+def hl_call_cost(cfg, n: int = 50) -> float:
+    """Median seconds of one traced HL call of an (untrained) HL network of ``cfg``, [1, K, 4]."""
+    net = H.build_hl(cfg).eval()
+    x, t = torch.zeros(1, cfg.n_subgoals, 4), torch.ones(1, dtype=torch.long)
+    traced = H.trace_network(net, x, t)
+    with torch.no_grad():
+        return _median_call(lambda: traced(x, t), n)
+
+
+def ll_call_cost(cfg, n: int = 50) -> float:
+    """Median seconds of one traced LL call over all N segments, [N, h, 6] (+ the [N, 8] cond)."""
+    net = H.build_ll(cfg).eval()
+    ex = [torch.zeros(cfg.n_segments, cfg.h, 6), torch.ones(cfg.n_segments, dtype=torch.long)]
+    if net.embed.cond_dim:
+        ex.append(torch.zeros(cfg.n_segments, net.embed.cond_dim))
+    traced = H.trace_network(net, *ex)
+    with torch.no_grad():
+        return _median_call(lambda: traced(*ex), n)
+
+
+def balanced_hl_dim(cfg, dims=(32, 48, 64, 96, 128, 160, 192, 256), mults=(1, 2, 4)):
+    """The smallest HL width (with ``mults``) whose call costs at least the LL call; returns
+    (dim, {dim: HL seconds}, LL seconds). Falls back to the largest width tried."""
+    ll_c = ll_call_cost(cfg)
+    costs = {}
+    for d in dims:
+        costs[d] = hl_call_cost(dataclasses.replace(cfg, hl_dim=d, hl_dim_mults=tuple(mults)))
+        if costs[d] >= ll_c:
+            return d, costs, ll_c
+    return dims[-1], costs, ll_c
+
+
+def configs_for(maze: str, T: int = 32, budget=None, **hier_overrides):
+    """(flat, bhd, chd) configs with the same T; the flat net is the hierarchical LL's net over L."""
+    cfg_bhd = chdlite.configs.get(f"bhd-{maze}", budget, n_diffusion_steps=T, **hier_overrides)
+    cfg_chd = chdlite.configs.get(f"chd-{maze}", budget, n_diffusion_steps=T, **hier_overrides)
+    cfg_flat = chdlite.configs.get(f"diffuser-{maze}", budget, n_diffusion_steps=T, horizon=cfg_chd.plan_length,
+                                   dim=cfg_chd.ll_dim, dim_mults=cfg_chd.ll_dim_mults)
+    return cfg_flat, cfg_bhd, cfg_chd
+
+
+ROWS = (("Diffuser (flat)", "flat", {}),
+        ("BHD, HL classifier", "bhd", {"classifier": "hl"}),
+        ("BHD, no classifier", "bhd0", {"classifier": "none"}),
+        ("CHD async threads", "chd", {"classifier": "segment", "parallel": "threads"}),
+        ("CHD async serial", "chd_serial", {"classifier": "segment", "parallel": "serial"}),
+        ("CHD sync", "chd_sync", {"classifier": "segment", "schedule_mode": "sync"}),
+        ("CHD async threads, no classifier", "chd0", {"classifier": "none", "parallel": "threads"}),
+        ("CHD async serial, no classifier", "chd0_serial", {"classifier": "none", "parallel": "serial"}))
+
+
+def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, use_trained: bool = False,
+            budget=None, trace: bool = True, **hier_overrides) -> dict:
+    """Time every row of :data:`ROWS` on one far start of ``maze``; returns a dict with
+    ``rows`` [(name, key, seconds, rounds, classifier_calls)], ``seconds`` {key: s},
+    ``costs`` (one call of each network) and ``floor`` (the ideal-overlap CHD/BHD ratio)."""
+    if plans < 1:
+        raise ValueError(f"plans must be >= 1, got {plans}")
+    cfg_flat, cfg_bhd, cfg_chd = configs_for(maze, T, budget, **hier_overrides)
+    if not trace:
+        cfg_bhd, cfg_chd = (dataclasses.replace(c, trace=False) for c in (cfg_bhd, cfg_chd))
+    p = trained(cfg_flat, cfg_bhd, cfg_chd) if use_trained else untrained(cfg_flat, cfg_bhd, cfg_chd)
+    if trace:
+        # the flat planner gets the same execution engine as the hierarchical ones
+        ex = [torch.zeros(1, cfg_flat.horizon, 6), torch.ones(1, dtype=torch.long)]
+        if p["flat"].net.embed.cond_dim:
+            ex.append(torch.zeros(1, p["flat"].net.embed.cond_dim))
+        p["flat"].net = H.trace_network(p["flat"].net, *ex)
+    rows = []
+    for name, key, opts in ROWS:
+        planner = p["flat"] if key == "flat" else p["bhd" if key.startswith("bhd") else "chd"].with_options(**opts)
+        rows.append((name, planner, key))
+    obs, goal = start_goal(maze)
+    timed = time_rows(rows, obs, goal, plans, warmup)
+    costs = component_costs(rows[3][1], rows[1][1])
+    hl_c, ll_c = costs["HL call"], costs["LL call (CHD)"]
+    return {"maze": maze, "T": T, "plans": plans, "configs": {"flat": cfg_flat, "bhd": cfg_bhd, "chd": cfg_chd},
+            "rows": [(name, key, timed[key][0], timed[key][1].get("rounds", T), timed[key][1].get("classifier_calls", 0))
+                     for name, _, key in rows],
+            "seconds": {key: sec for key, (sec, _) in timed.items()}, "costs": costs,
+            "floor": (T + 1) * max(hl_c, ll_c) / (T * (hl_c + ll_c)), "threads": torch.get_num_threads()}

@@ -1,0 +1,51 @@
+"""Reference solutions of the four coupling exercises (exercises/ex*_*.md).
+
+Read these after you have tried: each notebook falls back on them (and says so) until your own
+function passes its check. They depend only on torch and chdlite, so both the notebooks (whose
+working directory is exercises/) and the tests can import this file.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+Tensor = torch.Tensor
+
+
+# ---------------------------------------------------------------- exercise 1
+def async_hl_guidance(mean_g: Tensor, var_g: Tensor, grad_g: Tensor, beta_t: float, lambda_g: float) -> Tensor:
+    """Eqs. (asy classifier 1-2): mu_theta_g + lambda_g Sigma^g_t sqrt(1 - beta_t) grad log p_phi."""
+    return mean_g + lambda_g * var_g * math.sqrt(1.0 - float(beta_t)) * grad_g
+
+
+# ---------------------------------------------------------------- exercise 2
+def segment_log_p(net, tau_g: Tensor, tau_x: Tensor, t: int, n_segments: int) -> Tensor:
+    """Eq. (chd classifier segment): sum_i net(tau^x_{t,i}, t, (g_{t,i}, g_{t,i+1})), [B]."""
+    pairs = torch.cat([tau_g[:, :-1], tau_g[:, 1:]], dim=-1).reshape(-1, 2 * tau_g.shape[-1])   # [B*N, 8]
+    tt = torch.full((tau_x.shape[0],), int(t), dtype=torch.long, device=tau_x.device)
+    return net(tau_x, tt, pairs).reshape(-1, n_segments).sum(1)
+
+
+# ---------------------------------------------------------------- exercise 3
+def async_schedule(T: int) -> list:
+    """Algorithm 2: [[("hl", T)], [("hl", T-1), ("ll", T)], ..., [("hl", 1), ("ll", 2)], [("ll", 1)]]."""
+    return [[("hl", T)]] + [[("hl", t), ("ll", t + 1)] for t in range(T - 1, 0, -1)] + [[("ll", 1)]]
+
+
+def sync_schedule(T: int) -> list:
+    """The synchronous chain for comparison: HL step t, then LL step t, for t = T..1 (2T rounds)."""
+    out = []
+    for t in range(T, 0, -1):
+        out += [[("hl", t)], [("ll", t)]]
+    return out
+
+
+# ---------------------------------------------------------------- exercise 4
+def lambda_sweep(planner, lambdas, env_id: str, episodes: int, seed: int) -> dict:
+    """{float(lam): Scores} of planner.with_options(lambda_g=lam), every lambda on the same episodes."""
+    import chdlite
+
+    return {float(lam): chdlite.evaluate(planner.with_options(lambda_g=float(lam)), env_id, episodes=episodes,
+                                         seed=seed, reference=False, progress=False)
+            for lam in lambdas}

@@ -137,16 +137,17 @@ def ll_call_cost(cfg, n: int = 50) -> float:
         return _median_call(lambda: traced(*ex), n)
 
 
-def balanced_hl_dim(cfg, dims=(32, 48, 64, 96, 128, 160, 192, 256), mults=(1, 2, 4)):
-    """The smallest HL width (with ``mults``) whose call costs at least the LL call; returns
-    (dim, {dim: HL seconds}, LL seconds). Falls back to the largest width tried."""
+def balanced_hl_dim(cfg, dims=(32, 48, 64, 72, 80, 88, 96, 112, 128, 160), mults=(1, 2, 4)):
+    """The HL width (with ``mults``) whose call cost is closest to the LL call's; returns
+    (dim, {dim: HL seconds}, LL seconds). Stops early once a width costs more than the LL."""
     ll_c = ll_call_cost(cfg)
     costs = {}
     for d in dims:
         costs[d] = hl_call_cost(dataclasses.replace(cfg, hl_dim=d, hl_dim_mults=tuple(mults)))
         if costs[d] >= ll_c:
-            return d, costs, ll_c
-    return dims[-1], costs, ll_c
+            break
+    best = min(costs, key=lambda d: abs(costs[d] - ll_c))
+    return best, costs, ll_c
 
 
 def configs_for(maze: str, T: int = 32, budget=None, **hier_overrides):

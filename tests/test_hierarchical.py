@@ -294,3 +294,64 @@ def test_registered_configs_follow_the_paper():
     assert cfg.ll_subgoal_input == "hl_x0"
     assert cfg.ll_key() == chdlite.configs.get("bhd-umaze").ll_key()
     assert chdlite.configs.get("chd-umaze", ll_subgoal_input="cond").ll_key() != cfg.ll_key()
+
+
+# ------------------------------------------------------------------------------ diagnostics and options
+def test_bhd_fills_given_subgoals_and_rejects_bad_ones(planners):
+    b, _ = planners
+    p = b.with_options(classifier="none").plan(OBS, GOAL, seed=0)
+    sub = p.subgoals.copy()
+    sub[1, :2] += 0.3                                   # move the inner subgoal
+    q = b.with_options(classifier="none").plan(OBS, GOAL, seed=0, subgoals=sub)
+    assert q.info["hl_calls"] == 0 and q.info["rounds"] == T
+    np.testing.assert_allclose(q.subgoals, sub, atol=1e-4)       # kept, not re-planned
+    np.testing.assert_allclose(q.states[h - 1, :2], sub[1, :2], atol=1e-4)   # the LL inpaints them
+    with pytest.raises(ValueError, match="shape"):
+        b.plan(OBS, GOAL, subgoals=sub[:2])
+    bad = sub.copy()
+    bad[0, :2] += 1.0
+    with pytest.raises(ValueError, match="first subgoal"):
+        b.plan(OBS, GOAL, subgoals=bad)
+    nan = sub.copy()
+    nan[1, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        b.plan(OBS, GOAL, subgoals=nan)
+
+
+def test_classifier_accuracy_reports_r2_per_level(planners):
+    b, c = planners
+    r2 = H.classifier_accuracy(b, "hl", levels=[0, T], n=32)
+    assert set(r2) == {0, T} and all(np.isfinite(v) and v <= 1.0 for v in r2.values())
+    with pytest.raises(ValueError, match="not loaded"):
+        H.classifier_accuracy(b, "trajectory")
+    with pytest.raises(ValueError, match="outside"):
+        H.classifier_accuracy(c, "segment", levels=[T + 1], n=8)
+
+
+def test_segment_classifier_reads_the_goal_only_when_asked(cache):
+    cfg = chdlite.configs.get("chd-umaze", **TINY)
+    assert cfg.cls_goal_input
+    with_goal = H.build_classifier(cfg, "segment")
+    without = H.build_classifier(dataclasses.replace(cfg, cls_goal_input=False), "segment")
+    assert with_goal.embed.cond_dim == 12 and without.embed.cond_dim == 8
+    assert cfg.classifier_key("segment") != dataclasses.replace(cfg, cls_goal_input=False).classifier_key("segment")
+    # the HL classifier never reads it (its input holds the goal already): same key either way
+    assert cfg.classifier_key("hl") == dataclasses.replace(cfg, cls_goal_input=False).classifier_key("hl")
+    tau_g = torch.randn(2, K, 4)
+    cond = H.segment_classifier_cond(tau_g, True)
+    assert cond.shape == (2 * (K - 1), 12)
+    torch.testing.assert_close(cond[:, 8:], tau_g[:, -1:].expand(2, K - 1, 4).reshape(-1, 4))
+
+
+def test_cond_diagnostics_need_the_cond_ll_and_measure_it(cache):
+    faithful = chdlite.train(chdlite.configs.get("chd-umaze", **TINY, ll_subgoal_input="cond"), progress=False)
+    rel = chd.cond_reliance(faithful, levels=[1, T], n=16)
+    assert rel["levels"] == [1, T] and len(rel["alpha"]) == 2 and all(np.isfinite(rel["alpha"]))
+    adh = chd.subgoal_adherence(faithful, n=4, chain="forward")
+    assert adh["end_error"].shape == (4, K - 2) and adh["junction_gap"].shape == (4, K - 2)
+    assert np.all(adh["end_error"] >= 0)
+    with pytest.raises(ValueError, match="chain"):
+        chd.subgoal_adherence(faithful, chain="noisy")
+    default = chdlite.train(chdlite.configs.get("chd-umaze", **TINY), progress=False)
+    with pytest.raises(ValueError, match="'cond' LL"):
+        chd.cond_reliance(default)

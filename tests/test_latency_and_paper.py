@@ -1,0 +1,48 @@
+"""chdlite.latency (the structure of its measurements, never a timing) and chdlite.paper."""
+import pytest
+import torch
+
+from chdlite import latency, paper
+
+TINY = dict(n_subgoals=3, h=8, hl_dim=8, hl_dim_mults=(1, 2), ll_dim=8, ll_dim_mults=(1, 2), cls_dim=8,
+            cls_dim_mults=(1, 2), cls_hidden=16)
+
+
+def test_measure_counts_the_rounds_of_each_schedule():
+    torch.set_num_threads(1)
+    T = 4
+    res = latency.measure("umaze", T=T, plans=1, warmup=0, **TINY)
+    rounds = {key: r for _, key, _, r, _ in res["rows"]}
+    assert rounds["flat"] == T
+    assert rounds["bhd"] == rounds["bhd0"] == rounds["chd_sync"] == 2 * T
+    assert rounds["chd"] == rounds["chd0"] == rounds["chd_serial"] == T + 1
+    assert all(s > 0 for s in res["seconds"].values())
+    # the ideal-overlap floor lies between (T+1)/2T (equal costs) and (T+1)/T (one level free)
+    assert (T + 1) / (2 * T) - 1e-9 <= res["floor"] <= (T + 1) / T
+    calls = {key: c for _, key, _, _, c in res["rows"]}
+    assert calls["chd0"] == 0 and calls["bhd0"] == 0
+
+
+def test_measure_rejects_no_plans():
+    with pytest.raises(ValueError, match="plans"):
+        latency.measure("umaze", T=2, plans=0, **TINY)
+
+
+def test_balanced_width_is_one_of_the_tried_ones():
+    _, _, cfg = latency.configs_for("umaze", 4, None, **TINY)
+    dim, costs, ll = latency.balanced_hl_dim(cfg, dims=(8, 16))
+    assert dim in costs and set(costs) <= {8, 16} and ll > 0
+
+
+def test_paper_numbers_lookup():
+    assert paper.maze_score("chd", "umaze") == (142.8, 2.9)
+    assert paper.maze_score("bhd", "large", "multi2d") == (150.8, 6.0)
+    with pytest.raises(KeyError, match="maze"):
+        paper.maze_score("chd", "huge")
+    with pytest.raises(KeyError, match="task"):
+        paper.maze_score("chd", "umaze", "kitchen")
+    with pytest.raises(KeyError, match="no 'jdm'"):
+        paper.maze_score("jdm", "umaze")
+    # Table 3's CHD column is the mean of Fig. 3's CHD row (the paper's own consistency)
+    chd = [paper.MAZE_RESULTS["maze2d"][m]["chd"][0] for m in ("umaze", "medium", "large")]
+    assert abs(sum(chd) / 3 - paper.ABLATIONS["maze2d"]["chd"][0]) < 0.1

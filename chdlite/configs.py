@@ -191,6 +191,7 @@ class HLTrainConfig:
     lr: float
     lr_warmup: int
     train_steps: int
+    snapshot_every: int
     ema_decay: float
     seed: int
     model_format: int
@@ -219,6 +220,7 @@ class LLTrainConfig:
     lr: float
     lr_warmup: int
     train_steps: int
+    snapshot_every: int
     ema_decay: float
     seed: int
     model_format: int
@@ -307,6 +309,7 @@ class HierConfig:
     lr_warmup: int = 0
     train_steps: int = 3000
     cls_train_steps: int = 2000
+    snapshot_every: int = 0          # keep HL / LL EMA snapshots every that many steps (learning curves)
     ema_decay: float = 0.995
     seed: int = 0
     reward_threshold: float = 0.5
@@ -373,8 +376,8 @@ class HierConfig:
                              n_diffusion_steps=self.n_diffusion_steps, predict=self.predict,
                              schedule=self.schedule, dim=self.hl_dim, dim_mults=tuple(self.hl_dim_mults),
                              batch_size=self.batch_size, lr=self.lr, lr_warmup=self.lr_warmup,
-                             train_steps=self.train_steps, ema_decay=self.ema_decay, seed=self.seed,
-                             model_format=self.model_format)
+                             train_steps=self.train_steps, snapshot_every=self.snapshot_every,
+                             ema_decay=self.ema_decay, seed=self.seed, model_format=self.model_format)
 
     def ll_key(self) -> LLTrainConfig:
         return LLTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
@@ -383,7 +386,8 @@ class HierConfig:
                              conditioning=self.ll_conditioning,
                              dim=self.ll_dim, dim_mults=tuple(self.ll_dim_mults), batch_size=self.ll_batch_size,
                              lr=self.lr, lr_warmup=self.lr_warmup, train_steps=self.train_steps,
-                             ema_decay=self.ema_decay, seed=self.seed, model_format=self.model_format)
+                             snapshot_every=self.snapshot_every, ema_decay=self.ema_decay, seed=self.seed,
+                             model_format=self.model_format)
 
     def classifier_key(self, mode: Optional[str] = None) -> Optional[ClassifierTrainConfig]:
         """The key of the classifier ``mode`` (default: this config's); None for ``"none"``."""
@@ -422,7 +426,7 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
     # cond vector): a starting point that the chapters tune
     return HierConfig(name=f"{kind}-{maze}", budget=budget, kind=kind, data=DataConfig(maze=maze),
                       n_subgoals=K, classifier=classifier, lr=1e-3, lr_warmup=200, train_steps=1500,
-                      cls_train_steps=3000, ll_batch_size=32, **ll_input)
+                      cls_train_steps=3000, ll_batch_size=32, snapshot_every=300, **ll_input)
 
 
 for _m in ("umaze", "medium", "large"):

@@ -355,3 +355,18 @@ def test_cond_diagnostics_need_the_cond_ll_and_measure_it(cache):
     default = chdlite.train(chdlite.configs.get("chd-umaze", **TINY), progress=False)
     with pytest.raises(ValueError, match="'cond' LL"):
         chd.cond_reliance(default)
+
+
+def test_hierarchical_snapshots_give_earlier_planners(cache):
+    cfg = chdlite.configs.get("bhd-umaze", **dict(TINY, snapshot_every=3))
+    b = chdlite.train(cfg, progress=False)
+    assert b.snapshots() == [3, 6]
+    early = b.at_snapshot(3)
+    assert early.cfg == b.cfg and early.classifiers is b.classifiers
+    w_early = next(early.ll.parameters()).detach()
+    w_final = next(b.ll.parameters()).detach()
+    assert not torch.equal(w_early, w_final)
+    assert early.plan(OBS, GOAL, seed=0).states.shape == (L, 4)
+    with pytest.raises(ValueError, match="no HL/LL snapshot"):
+        b.at_snapshot(4)
+    assert chdlite.configs.get("bhd-umaze", **TINY).hl_key() != cfg.hl_key()   # a model field

@@ -146,8 +146,9 @@ def _train_ll(cfg: HierConfig, progress: bool = True) -> dict:
         return {"loss_x": d.training_loss(ll, x0, generator=g, condition=cond)}
 
     res = fit({"ll": ll}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
-              desc=f"train {cfg.name} LL", progress=progress, lr_warmup=cfg.lr_warmup)
-    return dict(modules=res.modules, ema=res.ema, extra=H._extra(hd, res))
+              desc=f"train {cfg.name} LL", progress=progress, lr_warmup=cfg.lr_warmup,
+              snapshot_every=cfg.snapshot_every)
+    return dict(modules=res.modules, ema=res.ema, extra=H._extra(hd, res), snapshots=res.snapshots)
 
 
 def train(cfg: HierConfig, retrain: bool = False, progress: bool = True) -> BHDPlanner:

@@ -362,8 +362,9 @@ def _train_hl(cfg: HierConfig, progress: bool) -> dict:
         return {"loss_g": d.training_loss(hl, g0, generator=g, condition=cond)}
 
     res = fit({"hl": hl}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
-              desc=f"train {cfg.name} HL", progress=progress, lr_warmup=cfg.lr_warmup)
-    return dict(modules=res.modules, ema=res.ema, extra=_extra(hd, res))
+              desc=f"train {cfg.name} HL", progress=progress, lr_warmup=cfg.lr_warmup,
+              snapshot_every=cfg.snapshot_every)
+    return dict(modules=res.modules, ema=res.ema, extra=_extra(hd, res), snapshots=res.snapshots)
 
 
 def train_hl(cfg: HierConfig, retrain: bool = False, progress: bool = True) -> dict:
@@ -524,6 +525,21 @@ class HierPlanner:
     @property
     def classifier_net(self) -> Optional[nn.Module]:
         return None if self.cfg.classifier == "none" else self.classifiers[self.cfg.classifier]
+
+    def snapshots(self) -> list:
+        """Training steps at which both the HL and the LL kept EMA snapshots (``snapshot_every``)."""
+        steps = [set(int(k) for k in (self.payloads.get(n) or {}).get("snapshots", {})) for n in ("hl", "ll")]
+        return sorted(steps[0] & steps[1])
+
+    def at_snapshot(self, step: int) -> "HierPlanner":
+        """The planner with the HL and LL of training step ``step`` (the classifiers stay final)."""
+        if step not in self.snapshots():
+            raise ValueError(f"no HL/LL snapshot at step {step}; available: {self.snapshots()}")
+        hl = build_hl(self.cfg)
+        hl.load_state_dict(self.payloads["hl"]["snapshots"][str(step)]["hl"])
+        ll = build_ll(self.cfg)
+        ll.load_state_dict(self.payloads["ll"]["snapshots"][str(step)]["ll"])
+        return type(self)(self.cfg, hl.eval(), ll.eval(), self.normalizer, self.classifiers, self.payloads, self.device)
 
     def with_options(self, *, progress: bool = False, **kw) -> "HierPlanner":
         """The same trained networks with other sampling fields (``HierConfig.SAMPLING_FIELDS``).

@@ -125,10 +125,17 @@ class GaussianDiffusion:
         for k, v in self._f64.items():
             setattr(self, k, v.to(dtype))
 
+    def to(self, device) -> "GaussianDiffusion":
+        """Move the schedule tensors to ``device`` (e.g. "cuda"), in place; returns self."""
+        device = torch.device(device)
+        for k in self._f64:
+            setattr(self, k, getattr(self, k).to(device))
+        return self
+
     # -- helpers ---------------------------------------------------------------------------
     def _t(self, t: Union[int, Tensor], x: Tensor) -> Tensor:
         if isinstance(t, int):
-            t = torch.full((x.shape[0],), t, dtype=torch.long)
+            t = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
         t = torch.as_tensor(t)
         if t.dtype.is_floating_point:
             raise TypeError("t must hold integers 0..T")

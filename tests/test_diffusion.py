@@ -135,3 +135,10 @@ def test_bad_inputs_raise():
         GaussianDiffusion(8, schedule="sigmoid")
     with pytest.raises(ValueError, match="expected"):
         d.training_loss(lambda x, t: x[:, :2], x)
+
+
+def test_to_moves_the_schedule_and_keeps_values():
+    d = GaussianDiffusion(8, predict="x0")
+    before = d.betas.clone()
+    assert d.to("cpu") is d and d.betas.device.type == "cpu"
+    assert torch.equal(d.betas, before)

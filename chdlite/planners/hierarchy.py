@@ -42,16 +42,9 @@ PAIR_DIM = 2 * STATE_DIM
 
 # ----------------------------------------------------------------------------- networks
 def build_diffusion(cfg: HierConfig, device="cpu") -> GaussianDiffusion:
-    """One schedule for both levels (the paper uses T = 32 for HL and LL, Table 5).
-
-    For a CUDA device the schedule buffers are moved there (GaussianDiffusion keeps them on the
-    CPU and has no ``to()``; its ``_at`` gathers with the step tensor's device)."""
-    d = GaussianDiffusion(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict)
-    device = torch.device(device)
-    if device.type != "cpu":
-        for name in d._f64:
-            setattr(d, name, getattr(d, name).to(device))
-    return d
+    """One schedule for both levels (the paper uses T = 32 for HL and LL, Table 5), its
+    tensors on ``device``."""
+    return GaussianDiffusion(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict).to(device)
 
 
 def on_device(cond: Inpaint, device) -> Inpaint:

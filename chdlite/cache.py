@@ -6,6 +6,8 @@ import hashlib
 import json
 import math
 import os
+import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -69,3 +71,23 @@ def config_hash(obj) -> str:
         raise TypeError(f"config_hash expects a dataclass instance or a dict, got {type(obj).__name__}")
     text = json.dumps(_canonical(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+@contextmanager
+def atomic_write(path, binary: bool = False):
+    """Open a temporary file beside ``path`` for writing; on success it replaces ``path`` in one
+    step (``os.replace``), on any error it is removed. A reader never sees a half-written file,
+    even when another process writes the same cache entry at the same time."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

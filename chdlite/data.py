@@ -10,8 +10,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +18,7 @@ from typing import Optional
 import numpy as np
 from tqdm import tqdm
 
-from chdlite.cache import cache_dir, config_hash
+from chdlite.cache import atomic_write, cache_dir, config_hash
 from chdlite.envs.expert import WaypointExpert
 from chdlite.envs.maps import EPISODE_STEPS, get_layout
 from chdlite.envs.maze import PymunkMazeEnv
@@ -203,19 +201,9 @@ def save_demonstrations(path, demos: Demonstrations) -> Path:
     except TypeError as e:
         raise ValueError(f"Demonstrations.meta must be JSON-serialisable: {e}") from None
     arrays = {name: getattr(demos, name) for name in _ARRAYS}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays, meta=np.array(meta_json), format_version=np.array(FORMAT_VERSION),
-                     checksum=np.array(_checksum(arrays, meta_json)))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path, binary=True) as f:
+        np.savez(f, **arrays, meta=np.array(meta_json), format_version=np.array(FORMAT_VERSION),
+                 checksum=np.array(_checksum(arrays, meta_json)))
     return path
 
 

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from typing import Callable, List, Optional, Sequence
 
@@ -19,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from chdlite.cache import cache_dir, config_hash
+from chdlite.cache import atomic_write, cache_dir, config_hash
 from chdlite.envs.expert import WaypointExpert
 from chdlite.envs.maps import MazeLayout
 from chdlite.envs.maze import PHYSICS_VERSION, PymunkMazeEnv
@@ -279,11 +277,8 @@ def reference_returns(env_id: str, episodes: int = 50, seed: int = 0, task: Opti
         rand[k] = rollout_policy(random_policy(s), env, s, start, goal).episode_return
         expert[k] = rollout_policy(expert_policy(u.layout, goal, s), env, s, start, goal).episode_return
     env.close()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_write(path) as f:
         json.dump({"key": key, "random": rand.tolist(), "expert": expert.tolist()}, f)
-    os.replace(tmp, path)
     return {"random": rand, "expert": expert}
 
 

@@ -62,6 +62,8 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from chdlite.cache import atomic_write
+
 SCHEMA = 1
 METHODS = ("diffuser", "bhd", "chd")
 MAZES = ("umaze", "medium", "large")
@@ -148,17 +150,9 @@ def machine_info() -> dict:
 def write_json_atomic(path, data: dict) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path) as f:
+        json.dump(data, f, indent=1, allow_nan=False)
+        f.write("\n")
     return path
 
 

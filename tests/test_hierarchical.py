@@ -370,3 +370,12 @@ def test_hierarchical_snapshots_give_earlier_planners(cache):
     with pytest.raises(ValueError, match="no HL/LL snapshot"):
         b.at_snapshot(4)
     assert chdlite.configs.get("bhd-umaze", **TINY).hl_key() != cfg.hl_key()   # a model field
+
+
+def test_with_options_leaves_the_original_planner_alone(planners):
+    _, c = planners
+    before = (set(c.classifiers), set(c.payloads))
+    other = c.with_options(classifier="trajectory")
+    assert "trajectory" in other.classifiers and "classifier-trajectory" in other.payloads
+    assert (set(c.classifiers), set(c.payloads)) == before
+    assert other.hl is c.hl and other.ll is c.ll          # the networks are shared, not copied

@@ -545,13 +545,14 @@ class HierPlanner:
             raise TypeError(f"with_options changes sampling fields only ({', '.join(HierConfig.SAMPLING_FIELDS)}); "
                             f"{sorted(bad)} would need retraining: use chdlite.train(dataclasses.replace(cfg, ...))")
         cfg = dataclasses.replace(self.cfg, **kw)
-        classifiers = self.classifiers
+        # copies: the new planner may hold one more classifier; this one stays as it was
+        classifiers, payloads = dict(self.classifiers), dict(self.payloads)
         if cfg.classifier != "none" and cfg.classifier not in classifiers:
             payload = train_classifier(cfg, cfg.classifier, progress=progress)
             classifiers[cfg.classifier] = load_module(build_classifier(cfg, cfg.classifier), payload,
                                                       "classifier").to(self.device)
-            self.payloads[f"classifier-{cfg.classifier}"] = payload
-        new = type(self)(cfg, self.hl, self.ll, self.normalizer, classifiers, self.payloads, self.device)
+            payloads[f"classifier-{cfg.classifier}"] = payload
+        new = type(self)(cfg, self.hl, self.ll, self.normalizer, classifiers, payloads, self.device)
         new._traced = self._traced            # the same networks: share their traces
         return new
 

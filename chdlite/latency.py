@@ -170,8 +170,9 @@ ROWS = (("Diffuser (flat)", "flat", {}),
 
 
 def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, use_trained: bool = False,
-            budget=None, trace: bool = True, **hier_overrides) -> dict:
-    """Time every row of :data:`ROWS` on one far start of ``maze``; returns a dict with
+            budget=None, trace: bool = True, keys=None, **hier_overrides) -> dict:
+    """Time the rows of :data:`ROWS` (all, or those whose key is in ``keys``; the component costs
+    need "bhd" and "chd") on one far start of ``maze``; returns a dict with
     ``rows`` [(name, key, seconds, rounds, classifier_calls)], ``seconds`` {key: s},
     ``costs`` (one call of each network) and ``floor`` (the ideal-overlap CHD/BHD ratio)."""
     if plans < 1:
@@ -186,13 +187,21 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
         if p["flat"].net.embed.cond_dim:
             ex.append(torch.zeros(1, p["flat"].net.embed.cond_dim))
         p["flat"].net = H.trace_network(p["flat"].net, *ex)
+    known = [key for _, key, _ in ROWS]
+    keys = known if keys is None else list(keys)
+    bad = sorted(set(keys) - set(known))
+    if bad or not {"bhd", "chd"} <= set(keys):
+        raise ValueError(f"keys must be among {known} and include 'bhd' and 'chd'; got {list(keys)}")
     rows = []
     for name, key, opts in ROWS:
+        if key not in keys:
+            continue
         planner = p["flat"] if key == "flat" else p["bhd" if key.startswith("bhd") else "chd"].with_options(**opts)
         rows.append((name, planner, key))
     obs, goal = start_goal(maze)
     timed = time_rows(rows, obs, goal, plans, warmup)
-    costs = component_costs(rows[3][1], rows[1][1])
+    by_key = {key: planner for _, planner, key in rows}
+    costs = component_costs(by_key["chd"], by_key["bhd"])
     hl_c, ll_c = costs["HL call"], costs["LL call (CHD)"]
     return {"maze": maze, "T": T, "plans": plans, "configs": {"flat": cfg_flat, "bhd": cfg_bhd, "chd": cfg_chd},
             "rows": [(name, key, timed[key][0], timed[key][1].get("rounds", T), timed[key][1].get("classifier_calls", 0))

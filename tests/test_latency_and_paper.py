@@ -46,3 +46,12 @@ def test_paper_numbers_lookup():
     # Table 3's CHD column is the mean of Fig. 3's CHD row (the paper's own consistency)
     chd = [paper.MAZE_RESULTS["maze2d"][m]["chd"][0] for m in ("umaze", "medium", "large")]
     assert abs(sum(chd) / 3 - paper.ABLATIONS["maze2d"]["chd"][0]) < 0.1
+
+
+def test_measure_can_time_a_subset_of_rows():
+    res = latency.measure("umaze", T=2, plans=1, warmup=0, keys=["bhd", "chd", "chd0"], **TINY)
+    assert set(res["seconds"]) == {"bhd", "chd", "chd0"}
+    with pytest.raises(ValueError, match="include 'bhd' and 'chd'"):
+        latency.measure("umaze", T=2, plans=1, keys=["chd"], **TINY)
+    with pytest.raises(ValueError, match="keys must be among"):
+        latency.measure("umaze", T=2, plans=1, keys=["bhd", "chd", "fast"], **TINY)

@@ -105,12 +105,13 @@ def _diffuser(maze: str, budget: str) -> DiffuserConfig:
                               lr=2e-4, train_steps=200_000, snapshot_every=20_000)
     # CPU recipe (chapter 3): a horizon that fits the demonstrations' pace (~43 steps per maze
     # unit; the U-maze's farthest start is 6 units from the goal), the endpoints as a global
-    # condition, 32 steps, lr 1e-3 with warm-up, 24 base channels. Measured on the U-maze: 95-100 % success after
-    # 900-1200 steps. The Medium and Large horizons are scaled the same way but not yet tuned.
+    # condition, 32 steps, lr 1e-3 with warm-up, 24 base channels. Measured on the U-maze: 95-100 %
+    # success after 900-1200 steps, so the U-maze trains 900 (chapter 3's time budget); the Medium
+    # and Large horizons are scaled the same way but not yet tuned, and keep 1200.
     horizon = {"umaze": 192, "medium": 384, "large": 512}[maze]
     return DiffuserConfig(name=f"diffuser-{maze}", budget=budget, data=DataConfig(maze=maze),
                           horizon=horizon, n_diffusion_steps=32, endpoint_cond=True, dim=24, lr=1e-3, lr_warmup=200,
-                          train_steps=1200, snapshot_every=300)
+                          train_steps=900 if maze == "umaze" else 1200, snapshot_every=300)
 
 
 def _jdm(maze: str, budget: str) -> JDMConfig:

@@ -25,7 +25,9 @@ Options:
                                 schedule_mode=sync (each ``with_options`` on top of --chd-options;
                                 the ablation classifiers are trained once if not cached)
     --no-reference              skip the self-measured normalisation (random / expert rollouts)
-    --threads N                 torch.set_num_threads(N) before anything runs
+    --threads N                 torch.set_num_threads(N) before anything runs (planning; models not
+                                cached yet train with ``$CHDLITE_TRAIN_THREADS``, see
+                                ``chdlite.training.train_threads``)
     --no-progress               no progress bars
 
 The JSON (``schema`` 1) holds the command, budget, seed, episodes, git commit and dirty flag,
@@ -478,6 +480,34 @@ def _pm(mean, se, scale=1.0, sign=False):
     return f"{m}{s}".rjust(16)
 
 
+BASE_METHODS = ("diffuser", "bhd", "chd")
+
+
+def config_drift(results, budget: Optional[str] = None) -> List[Tuple[str, str, str, object, object]]:
+    """Where a results file's models differ from what today's registered configs would train:
+    ``[(maze, method, field, recorded, current)]`` for the base rows (Diffuser, BHD, CHD; the
+    ablation rows reuse CHD's networks), sampling-only fields of the hierarchical configs left out.
+    Empty when the file matches the code's defaults at ``budget`` (default: the file's own)."""
+    from chdlite import configs
+
+    if isinstance(results, (str, os.PathLike)):
+        results = load(results)
+    budget = budget or results.get("budget") or "default"
+    skip = set(configs.HierConfig.SAMPLING_FIELDS) | {"name", "budget"}
+    out = []
+    for r in results["runs"]:
+        if r["method"] not in BASE_METHODS or not isinstance(r.get("config"), dict):
+            continue
+        current = jsonable(configs.get(f"{r['method']}-{r['maze']}", budget=budget))
+        for key in sorted(set(current) | set(r["config"])):
+            if key in skip:
+                continue
+            a, b = r["config"].get(key), current.get(key)
+            if a != b:
+                out.append((r["maze"], r["method"], key, a, b))
+    return out
+
+
 def table(results) -> str:
     """A text table: per (maze, task), each method's return, D4RL score and success (mean ±
     se), success from the far third of starts, then the paired differences a - b (mean ± se of
@@ -647,9 +677,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    from chdlite.training import train_threads
+
     commit, dirty = git_state()
     meta = {"command": ["python", "-m", "chdlite.results", *argv], "budget": args.budget,
-            "commit": commit, "dirty": dirty, "torch_threads": _torch_threads(), "machine": machine_info()}
+            "commit": commit, "dirty": dirty, "torch_threads": _torch_threads(),
+            "train_threads": train_threads(), "machine": machine_info()}
     jobs = [(m, t) for m in args.mazes for t in args.tasks]
     progress = not args.no_progress
     results = run(jobs, trained_planners(args.budget, progress=progress), episodes=args.episodes,

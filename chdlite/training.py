@@ -1,7 +1,8 @@
 """Training loop, EMA weights, checkpoints and the on-disk model cache.
 
 * :func:`fit` runs seeded Adam steps on a loss function with an EMA copy of the weights and a
-  tqdm bar; it is deterministic on the CPU for a fixed seed.
+  tqdm bar, with :func:`train_threads` intra-op threads; it is deterministic on the CPU for a
+  fixed seed and thread count.
 * :func:`save_checkpoint` / :func:`load_checkpoint` write and read one ``.pt`` file holding the
   state dicts, the EMA state dicts, the full config and small extras (normaliser, history).
   Loading uses ``torch.load(weights_only=True)``; a corrupted file or a config that differs from
@@ -16,6 +17,7 @@ import dataclasses
 import json
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -28,6 +30,40 @@ from chdlite.cache import cache_dir, config_hash
 
 CHECKPOINT_FORMAT = "chdlite-checkpoint"
 CHECKPOINT_VERSION = 1
+
+
+TRAIN_THREADS_ENV = "CHDLITE_TRAIN_THREADS"
+
+
+def train_threads() -> int:
+    """Intra-op torch threads for training: ``$CHDLITE_TRAIN_THREADS``, else min(2, cores).
+
+    The chapters plan with one thread (two planner threads of a CHD round must not each spawn
+    a thread team), but a training step's convolutions are large enough to share: two threads
+    make a Diffuser step about 1.5x faster on the book's 2-core machine. Two is the most we
+    measured; set the variable to use more. The thread count changes the order of float sums,
+    so checkpoints trained with different counts differ in the last bits."""
+    raw = os.environ.get(TRAIN_THREADS_ENV)
+    if raw is None or raw == "":
+        return max(1, min(2, os.cpu_count() or 1))
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"{TRAIN_THREADS_ENV} must be a positive integer, got {raw!r}")
+    return n
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run the block with ``torch.set_num_threads(n)`` and restore the previous count after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class CheckpointError(ValueError):
@@ -69,7 +105,8 @@ class FitResult:
     ema: Dict[str, nn.Module]
     history: Dict[str, List[float]] = field(default_factory=dict)
     snapshots: Dict[int, Dict[str, dict]] = field(default_factory=dict)
-    seconds: float = 0.0
+    seconds: float = 0.0            # wall-clock seconds of the loop
+    threads: int = 1                # intra-op threads it ran with
 
 
 LossFn = Callable[[int, torch.Generator], Dict[str, torch.Tensor]]
@@ -88,9 +125,19 @@ def fit(modules: Dict[str, nn.Module], loss_fn: LossFn, *, steps: int, lr: float
         ema_decay: EMA decay applied after every step.
         snapshot_every: if > 0, keep the EMA state dicts every that many steps (learning curves).
         log_every: record the mean loss over this many steps in ``history``.
+
+    Runs with :func:`train_threads` intra-op threads and restores the caller's count after.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    with torch_threads(train_threads()):
+        return _fit(modules, loss_fn, steps=steps, lr=lr, generator=generator, ema_decay=ema_decay,
+                    grad_clip=grad_clip, snapshot_every=snapshot_every, desc=desc, log_every=log_every,
+                    progress=progress, lr_warmup=lr_warmup)
+
+
+def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapshot_every, desc, log_every,
+         progress, lr_warmup) -> FitResult:
     params = [p for m in modules.values() for p in m.parameters()]
     opt = torch.optim.Adam(params, lr=lr)
     ema = {k: EMA(m, ema_decay) for k, m in modules.items()}
@@ -131,7 +178,7 @@ def fit(modules: Dict[str, nn.Module], loss_fn: LossFn, *, steps: int, lr: float
     for m in modules.values():
         m.eval()
     return FitResult(modules=modules, ema={k: e.model for k, e in ema.items()}, history=history,
-                     snapshots=snapshots, seconds=time.perf_counter() - t0)
+                     snapshots=snapshots, seconds=time.perf_counter() - t0, threads=torch.get_num_threads())
 
 
 # -- checkpoints --------------------------------------------------------------------------------

@@ -292,3 +292,19 @@ def test_main_writes_the_file_and_prints_the_table(tmp_path, monkeypatch, capsys
     assert [r["method"] for r in res["runs"]] == ["diffuser", "bhd", "chd"]
     printed = capsys.readouterr().out
     assert "umaze / maze2d" in printed and "chd - diffuser" in printed and str(out) in printed
+
+
+def test_config_drift_names_the_fields_that_changed():
+    from chdlite import configs
+
+    cfg = R.jsonable(configs.get("diffuser-umaze", budget="default"))
+    res = {"budget": "default", "runs": [{"maze": "umaze", "method": "diffuser", "config": dict(cfg)},
+                                          {"maze": "umaze", "method": "chd[classifier=none]", "config": {}}]}
+    assert R.config_drift(res) == []
+    res["runs"][0]["config"]["train_steps"] = cfg["train_steps"] + 1
+    assert R.config_drift(res) == [("umaze", "diffuser", "train_steps", cfg["train_steps"] + 1,
+                                          cfg["train_steps"])]
+    hier = R.jsonable(configs.get("chd-umaze", budget="default"))
+    hier["lambda_g"] = 0.0                      # a sampling option is not a different model
+    res = {"budget": "default", "runs": [{"maze": "umaze", "method": "chd", "config": hier}]}
+    assert R.config_drift(res) == []

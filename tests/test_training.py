@@ -6,7 +6,8 @@ import torch
 
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.nets import MLPDenoiser
-from chdlite.training import CheckpointError, cached, fit, load_checkpoint, save_checkpoint, seed_everything
+from chdlite.training import (TRAIN_THREADS_ENV, CheckpointError, cached, fit, load_checkpoint, save_checkpoint,
+                              seed_everything, train_threads)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +37,32 @@ def test_same_seed_gives_identical_losses_and_weights():
         assert torch.equal(pa, pb)
     c = _toy_fit(ToyConfig(seed=1))
     assert c.history["loss"] != a.history["loss"]
+
+
+def test_fit_trains_on_train_threads_and_restores_the_callers_count(monkeypatch):
+    monkeypatch.setenv(TRAIN_THREADS_ENV, "2")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        res = _toy_fit(ToyConfig(steps=3))
+        assert res.threads == 2
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("raw", ["0", "-1", "two", "1.5"])
+def test_bad_train_threads_is_a_clear_error(monkeypatch, raw):
+    monkeypatch.setenv(TRAIN_THREADS_ENV, raw)
+    with pytest.raises(ValueError, match=TRAIN_THREADS_ENV):
+        train_threads()
+
+
+def test_train_threads_default_is_at_most_two(monkeypatch):
+    monkeypatch.delenv(TRAIN_THREADS_ENV, raising=False)
+    assert 1 <= train_threads() <= 2
+    monkeypatch.setenv(TRAIN_THREADS_ENV, "3")
+    assert train_threads() == 3
 
 
 def test_checkpoint_round_trip_and_config_mismatch(tmp_path):

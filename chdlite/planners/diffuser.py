@@ -161,7 +161,8 @@ def _train(cfg: DiffuserConfig, progress: bool = True) -> dict:
     res = fit({"net": net}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
               snapshot_every=cfg.snapshot_every, desc=f"train {cfg.name}", progress=progress,
               lr_warmup=cfg.lr_warmup)
-    extra = {"normalizer": normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds}
+    extra = {"normalizer": normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds,
+             "train_threads": res.threads}
     return dict(modules=res.modules, ema=res.ema, extra=extra, snapshots=res.snapshots)
 
 

@@ -339,7 +339,8 @@ def reward_scale(cfg: HierConfig) -> float:
 
 
 def _extra(hd: HierData, res) -> dict:
-    return {"normalizer": hd.normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds}
+    return {"normalizer": hd.normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds,
+             "train_threads": res.threads}
 
 
 def _train_hl(cfg: HierConfig, progress: bool) -> dict:

@@ -96,7 +96,7 @@ def component_costs(planner_chd, planner_bhd):
     tau_g = torch.randn(1, c.n_subgoals, 4, device=dev)
     tau_x = torch.randn(c.n_segments, c.h, 6, device=dev)
     s0, sg = tau_g[:, 0], tau_g[:, -1]
-    planner_chd._cond_g, planner_chd._cond_x = planner_chd.conditions(s0, sg)
+    planner_chd.use_endpoints(s0, sg)
     hl, ll, llb = planner_chd.hl_net(), planner_chd.ll_net(), planner_bhd.ll_net()
     t1, tN = planner_chd._t(5, 1), planner_chd._t(5, c.n_segments)
     pairs = H.subgoal_pairs(tau_g)

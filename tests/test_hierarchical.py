@@ -379,3 +379,18 @@ def test_with_options_leaves_the_original_planner_alone(planners):
     assert "trajectory" in other.classifiers and "classifier-trajectory" in other.payloads
     assert (set(c.classifiers), set(c.payloads)) == before
     assert other.hl is c.hl and other.ll is c.ll          # the networks are shared, not copied
+
+
+def test_inpaint_writes_the_plans_endpoints_and_needs_them_first(planners):
+    _, c = planners
+    fresh = chd.CHDPlanner(c.cfg, c.hl, c.ll, c.normalizer, c.classifiers)
+    tau_g = torch.zeros(1, c.cfg.n_subgoals, 4)
+    tau_x = torch.zeros(c.cfg.n_segments, c.cfg.h, 6)
+    with pytest.raises(RuntimeError, match="use_endpoints"):
+        fresh.inpaint(tau_g, tau_x)
+    s0, sg = torch.full((1, 4), 0.25), torch.full((1, 4), -0.5)
+    fresh.use_endpoints(s0, sg)
+    g, x = fresh.inpaint(tau_g, tau_x)
+    assert torch.equal(g[0, 0], s0[0]) and torch.equal(g[0, -1], sg[0])
+    assert torch.equal(x[0, 0, :4], s0[0]) and torch.equal(x[-1, -1, :4], sg[0])
+    assert float(x[1:-1].abs().sum()) == 0.0            # inner segments are left alone

@@ -125,6 +125,19 @@ class CHDPlanner(H.HierPlanner):
             return self._pair_inpaint(tau_g)(tau_x)
         return tau_x
 
+    # -- the plan's start and goal -------------------------------------------------------------
+    def use_endpoints(self, s0: Tensor, sg: Tensor):
+        """Fix the normalised start s0 [1, 4] and goal sg [1, 4] that the classifier and the
+        guidance inpaint; :meth:`plan` calls it at the start of every plan."""
+        self._cond_g, self._cond_x = self.conditions(s0, sg)
+
+    def inpaint(self, tau_g: Tensor, tau_x: Tensor) -> Tuple[Tensor, Tensor]:
+        """(tau^g [1, K, 4], tau^x [N, h, 6]) with the current plan's start and goal written in,
+        as every classifier call sees them (for code that replaces :meth:`log_p_optimal`)."""
+        if getattr(self, "_cond_g", None) is None:
+            raise RuntimeError("no plan endpoints yet: call use_endpoints(s0, sg) or plan() first")
+        return self._cond_g(tau_g), self._cond_x(tau_x)
+
     # -- the coupled classifier -----------------------------------------------------------------
     def log_p_optimal(self, tau_g: Tensor, tau_x: Tensor, s: int) -> Tensor:
         """log p_phi(O_{1:N} = 1 | tau^g_s, tau^x_s) up to a constant, [1].
@@ -136,8 +149,7 @@ class CHDPlanner(H.HierPlanner):
         The classifier was trained on (subgoals, segments) noised to the same level s."""
         c = self.cfg
         net, unit = self.classifiers[c.classifier], 1.0 / H.reward_scale(c)   # log p(O) = R in steps
-        tau_g = self._cond_g(tau_g)
-        tau_x = self._cond_x(tau_x)
+        tau_g, tau_x = self.inpaint(tau_g, tau_x)
         if c.classifier == "segment":
             v = net(tau_x, self._t(s, tau_x.shape[0]), H.segment_classifier_cond(tau_g, c.cls_goal_input))
             return unit * v.reshape(-1, c.n_segments).sum(1)
@@ -201,7 +213,7 @@ class CHDPlanner(H.HierPlanner):
         c = self.cfg
         s0, sg = self._endpoints(obs, goal_xy)
         # per-plan state read by the round's two halves (so one planner plans one plan at a time)
-        self._cond_g, self._cond_x = self.conditions(s0, sg)
+        self.use_endpoints(s0, sg)
         self._hl_calls = []
         z = self._noise(seed)
         self.hl_net(), self.ll_net()           # trace (once) before any worker thread needs them

@@ -41,8 +41,10 @@ def train_threads() -> int:
     The chapters plan with one thread (two planner threads of a CHD round must not each spawn
     a thread team), but a training step's convolutions are large enough to share: two threads
     make a Diffuser step about 1.5x faster on the book's 2-core machine. Two is the most we
-    measured; set the variable to use more. The thread count changes the order of float sums,
-    so checkpoints trained with different counts differ in the last bits."""
+    measured; set the variable to use more, or to 1 on a machine busy with other work (a
+    thread team that shares its cores with another busy process can run several times slower
+    than one thread). The count may change the order of float sums, so checkpoints trained with
+    different counts can differ in the last bits."""
     raw = os.environ.get(TRAIN_THREADS_ENV)
     if raw is None or raw == "":
         return max(1, min(2, os.cpu_count() or 1))

@@ -34,7 +34,7 @@ from chdlite.guidance import Inpaint
 from chdlite.nets import MLPValue, TemporalUnet, ValueNet
 from chdlite.planners.base import Plan, check_plan_inputs
 from chdlite.planners.diffuser import STATE_DIM, TRANSITION_DIM, state_normalizer, transitions
-from chdlite.training import cached, fit, seed_everything
+from chdlite.training import cached, fit, seed_everything, torch_threads
 
 Tensor = torch.Tensor
 PAIR_DIM = 2 * STATE_DIM
@@ -251,13 +251,9 @@ class Concurrent:
             yield
             return
         with self._lock:
-            before = torch.get_num_threads()
-            n = self.intra_op_threads or max(1, min(before, (os.cpu_count() or 2) // 2))
-            torch.set_num_threads(n)
-            try:
+            n = self.intra_op_threads or max(1, min(torch.get_num_threads(), (os.cpu_count() or 2) // 2))
+            with torch_threads(n):
                 yield
-            finally:
-                torch.set_num_threads(before)
 
     def close(self):
         if self._pool is not None:

@@ -15,13 +15,12 @@ import os
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Optional, Tuple
 
+from chdlite.envs.maps import ENV_IDS
+
 BUDGETS = ("default", "full")
 # bump when a change to the code makes old checkpoints of the same config invalid
 MODEL_FORMAT = 1
 
-MAZE_EPISODE_STEPS = {"umaze": 300, "medium": 600, "large": 800}
-ENV_IDS = {"umaze": "chdlite/PymunkMaze-UMaze-v0", "medium": "chdlite/PymunkMaze-Medium-v0",
-           "large": "chdlite/PymunkMaze-Large-v0"}
 
 
 @dataclass(frozen=True)
@@ -173,162 +172,105 @@ PARALLEL_MODES = ("threads", "serial")
 LL_SUBGOAL_INPUTS = ("cond", "cond+inpaint", "hl_x0")
 
 
-@dataclass(frozen=True)
-class HLTrainConfig:
-    """What shapes the trained HL denoiser (the cache key of ``hier-hl`` checkpoints).
-
-    Shared by BHD and CHD: both levels' HL models are the same diffuser over tau^g [K, 4] with
-    the start and goal inpainted, so one trained HL serves both planners."""
-
-    data: DataConfig
-    n_subgoals: int
-    h: int
-    n_diffusion_steps: int
-    predict: str
-    schedule: str
-    dim: int
-    dim_mults: Tuple[int, ...]
-    batch_size: int
-    lr: float
-    lr_warmup: int
-    train_steps: int
-    snapshot_every: int
-    ema_decay: float
-    seed: int
-    model_format: int
+# Which trained component a model field shapes. A field's metadata lists the components whose
+# cache key it enters (``key``) and, where the key calls it otherwise, under which name (``as``);
+# the keys are built from this metadata alone, so a new model field cannot be forgotten in a key.
+HL, LL, CLS = "hl", "ll", "classifier"
+ALL = (HL, LL, CLS)
 
 
-@dataclass(frozen=True)
-class LLTrainConfig:
-    """What shapes the trained LL denoiser (cache key of ``bhd-ll`` / ``chd-ll`` checkpoints).
-
-    ``conditioning``: ``"inpaint"`` (BHD: both clean endpoints inpainted, no cond vector),
-    ``"inpaint+cond"`` (BHD: inpainted and also given as the cond vector),
-    ``"noisy_subgoals"`` (CHD: cond = the segment's subgoal pair noised to level t-1) or
-    ``"noisy_subgoals+endpoints"`` (CHD, and the pair at x_t's own level t also written into the
-    segment's endpoint states of x_t: inpainting with the HL chain's noisy values)."""
-
-    data: DataConfig
-    n_subgoals: int
-    h: int
-    n_diffusion_steps: int
-    predict: str
-    schedule: str
-    conditioning: str
-    dim: int
-    dim_mults: Tuple[int, ...]
-    batch_size: int
-    lr: float
-    lr_warmup: int
-    train_steps: int
-    snapshot_every: int
-    ema_decay: float
-    seed: int
-    model_format: int
+def _model(default=dataclasses.MISSING, *, key=ALL, as_=None, derived=False):
+    """A model field: part of the cache keys of ``key`` (copied under the name ``as_``, or, with
+    ``derived``, entering them only through :meth:`HierConfig.derived_key_entries`)."""
+    return field(default=default, metadata={"key": tuple(key), "as": as_, "derived": derived})
 
 
-@dataclass(frozen=True)
-class ClassifierTrainConfig:
-    """What shapes a trained classifier (cache key of ``hier-classifier`` checkpoints).
-
-    ``mode``: ``"hl"`` (value of tau^g_t), ``"segment"`` (one net shared by all segments, cond =
-    the noisy subgoal pair) or ``"trajectory"`` (one net over all segments and the subgoals)."""
-
-    data: DataConfig
-    n_subgoals: int
-    h: int
-    n_diffusion_steps: int
-    schedule: str
-    mode: str
-    reward_threshold: float
-    goal_input: bool
-    dim: int
-    dim_mults: Tuple[int, ...]
-    hidden: int
-    batch_size: int
-    lr: float
-    train_steps: int
-    ema_decay: float
-    seed: int
-    model_format: int
+def _sampling(default):
+    """A sampling field: read only at planning time, never part of a cache key."""
+    return field(default=default, metadata={"sampling": True})
 
 
 @dataclass(frozen=True)
 class HierConfig:
     """A hierarchical diffusion planner: BHD (``kind="bhd"``, Appendix B) or CHD (``"chd"``, Sec. 3.2).
 
-    Design: the config is flat, so ``get("chd-umaze", lambda_g=0.0)`` and ``dataclasses.replace``
-    work as for the other planners, but only the *model* fields enter a cache key. They are
-    gathered by :meth:`hl_key`, :meth:`ll_key` and :meth:`classifier_key` into the frozen
-    dataclasses above, one checkpoint per trained component. The *sampling* fields (``classifier``
-    mode, ``lambda_g``, ``lambda_x``, ``n_guide_steps``, ``t_stopgrad``, ``t_max``,
-    ``schedule_mode``, ``parallel``, ``intra_op_threads``, ``trace``) and ``name`` / ``budget`` are read only
-    at planning time, so an ablation that changes only them re-uses every trained network
-    (switching ``classifier`` to a mode not trained yet trains just that classifier).
+    The config is flat, so ``get("chd-umaze", lambda_g=0.0)`` and ``dataclasses.replace`` work as
+    for the other planners. Three components are trained and cached separately, each under a
+    key built by :meth:`key` from the fields' metadata: the HL denoiser (``"hl"``, shared by BHD
+    and CHD), the LL denoiser (``"ll"``, shared by BHD and CHD's ``"hl_x0"`` variant) and one
+    classifier per mode (``"classifier"``). *Sampling* fields (``SAMPLING_FIELDS``) are read only
+    when planning, so an ablation that changes only them re-uses every trained network; ``name``
+    and ``budget`` are labels.
 
-    Fields (model): ``data``; ``n_subgoals`` K (N = K-1 segments); ``h`` states per segment
+    How the LL reads its subgoals (one vocabulary for every planner): *inpaint* = the subgoal pair
+    overwrites the segment's first and last states; *cond* = the pair enters the network as an
+    8-value cond vector (Diffuser's ``endpoint_cond`` does the same for the flat planner's start
+    and goal).
+
+    * ``ll_subgoal_input`` (CHD): ``"cond"``, the paper's eps_theta_x(g_{t-1,i}, tau^x_{t,i}, t):
+      the noisy pair g_{t-1} as the cond vector; ``"cond+inpaint"``: also the pair at x_t's own
+      level written into the segment's endpoints (they then carry no loss); ``"hl_x0"``, not the
+      paper's: BHD's inpainting LL (the same checkpoint), fed the HL's clean estimate
+      x0_theta_g(tau^g_t). BHD ignores the field.
+    * ``ll_endpoint_cond`` (the inpainting LL of BHD and ``"hl_x0"``): the clean pair also enters
+      as the cond vector.
+
+    Model fields: ``data``; ``n_subgoals`` K (N = K-1 segments); ``h`` states per segment
     (segment interval h-1); ``n_diffusion_steps`` T (HL and LL share one schedule); ``predict``
-    ("x0" or "eps"); ``schedule``; ``hl_dim``/``hl_dim_mults`` (HL TemporalUnet over [K, 4]);
-    ``ll_dim``/``ll_dim_mults`` (LL TemporalUnet over [h, 6]); ``ll_subgoal_input`` (CHD: how the
-    noisy subgoal pair enters the LL: ``"cond"``, the 8-value cond vector g_{t-1} only, or
-    ``"cond+inpaint"``, the cond vector and the pair at x_t's own level, g_t, written into the
-    segment's endpoint states, which then carry no loss; ``"hl_x0"``, not the paper's: BHD's LL
-    (clean endpoints inpainted, the same checkpoint) inpainted with the HL's current clean
-    estimate x0_theta_g(tau^g_t) of the subgoals; BHD ignores the field); ``ll_endpoint_cond``
-    (BHD's LL: the two inpainted clean endpoints also enter as the 8-value cond vector, the
-    chapter-3 Diffuser recipe, so BHD's and CHD's LLs have one architecture and differ only in
-    what the cond holds: clean subgoals or the noisy ones); ``cls_dim``/``cls_dim_mults``
-    (ValueNet of the segment / trajectory classifiers) and ``cls_hidden`` (MLPValue of the HL
-    classifier); ``batch_size`` (HL windows per step), ``ll_batch_size`` (segments per LL step),
+    ("x0" or "eps"); ``schedule``; ``hl_dim`` / ``hl_dim_mults`` (HL TemporalUnet over [K, 4]);
+    ``ll_dim`` / ``ll_dim_mults`` (LL TemporalUnet over [h, 6]); ``cls_goal_input`` (the segment
+    classifier also reads the plan's goal g_K); ``cls_dim`` / ``cls_dim_mults`` (ValueNet of the
+    segment and trajectory classifiers) and ``cls_hidden`` (MLPValue of the HL classifier);
+    ``batch_size`` (HL windows per step), ``ll_batch_size`` (segments per LL step),
     ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
-    ``cls_train_steps``, ``ema_decay``, ``seed``, ``reward_threshold``.
+    ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
+    ``model_format``.
     """
 
     name: str
     budget: str
-    data: DataConfig
-    kind: str = "chd"
-    n_subgoals: int = 5
-    h: int = 32
-    n_diffusion_steps: int = 32
-    predict: str = "x0"
-    schedule: str = "cosine"
-    hl_dim: int = 32
-    hl_dim_mults: Tuple[int, ...] = (1, 2)
-    ll_dim: int = 32
-    ll_dim_mults: Tuple[int, ...] = (1, 2, 4)
-    ll_subgoal_input: str = "cond"   # CHD: "cond" | "cond+inpaint" | "hl_x0" (see the docstring)
-    ll_endpoint_cond: bool = True    # BHD's LL also reads its two clean endpoints as the cond vector
-    cls_goal_input: bool = True      # the segment classifier also reads the plan's goal g_K (see hierarchy)
-    cls_dim: int = 16
-    cls_dim_mults: Tuple[int, ...] = (1, 2, 4)
-    cls_hidden: int = 256
-    batch_size: int = 32
-    ll_batch_size: int = 64
-    cls_batch_size: int = 64
-    lr: float = 2e-4
-    lr_warmup: int = 0
-    train_steps: int = 3000
-    cls_train_steps: int = 2000
-    snapshot_every: int = 0          # keep HL / LL EMA snapshots every that many steps (learning curves)
-    ema_decay: float = 0.995
-    seed: int = 0
-    reward_threshold: float = 0.5
-    model_format: int = MODEL_FORMAT
+    data: DataConfig = _model()
+    kind: str = _model("chd", key=(LL,), derived=True)        # enters the LL key through ll_input
+    n_subgoals: int = _model(5)
+    h: int = _model(32)
+    n_diffusion_steps: int = _model(32)
+    predict: str = _model("x0", key=(HL, LL))
+    schedule: str = _model("cosine")
+    hl_dim: int = _model(32, key=(HL,), as_="dim")
+    hl_dim_mults: Tuple[int, ...] = _model((1, 2), key=(HL,), as_="dim_mults")
+    ll_dim: int = _model(32, key=(LL,), as_="dim")
+    ll_dim_mults: Tuple[int, ...] = _model((1, 2, 4), key=(LL,), as_="dim_mults")
+    ll_subgoal_input: str = _model("cond", key=(LL,), derived=True)   # "cond" | "cond+inpaint" | "hl_x0"
+    ll_endpoint_cond: bool = _model(True, key=(LL,), derived=True)
+    cls_goal_input: bool = _model(True, key=(CLS,), derived=True)
+    cls_dim: int = _model(16, key=(CLS,), as_="dim")
+    cls_dim_mults: Tuple[int, ...] = _model((1, 2, 4), key=(CLS,), as_="dim_mults")
+    cls_hidden: int = _model(256, key=(CLS,), as_="hidden")
+    batch_size: int = _model(32, key=(HL,))
+    ll_batch_size: int = _model(64, key=(LL,), as_="batch_size")
+    cls_batch_size: int = _model(64, key=(CLS,), as_="batch_size")
+    lr: float = _model(2e-4)
+    lr_warmup: int = _model(0, key=(HL, LL))
+    train_steps: int = _model(3000, key=(HL, LL))
+    cls_train_steps: int = _model(2000, key=(CLS,), as_="train_steps")
+    snapshot_every: int = _model(0, key=(HL, LL))      # keep HL / LL EMA snapshots (learning curves)
+    ema_decay: float = _model(0.995)
+    seed: int = _model(0)
+    reward_threshold: float = _model(0.5, key=(CLS,))
+    model_format: int = _model(MODEL_FORMAT)
     # -- sampling only (never part of a cache key) --
-    classifier: str = "segment"      # "none" | "hl" | "segment" | "trajectory"
-    lambda_g: float = 1.0            # HL guidance scale (0: no LL -> HL feedback in CHD); log p(O) = R in steps
-    lambda_x: float = 1.0            # LL guidance scale (CHD)
-    n_guide_steps: int = 1
-    t_stopgrad: int = 0              # no guidance at classifier levels t < t_stopgrad
-    t_max: Optional[int] = 8         # no guidance at classifier levels t > t_max (None: none)
-    schedule_mode: str = "async"     # CHD: "async" (T+1 rounds) or "sync" (2T rounds)
-    parallel: str = "threads"        # async rounds: "threads" (concurrent HL and LL) or "serial"
-    intra_op_threads: Optional[int] = None  # torch threads during a threaded round (None: cores // 2)
-    trace: bool = True               # run the HL / LL denoisers as torch.jit traces when planning
+    classifier: str = _sampling("segment")     # "none" | "hl" | "segment" | "trajectory"
+    lambda_g: float = _sampling(1.0)           # HL guidance scale (0: no LL -> HL feedback in CHD)
+    lambda_x: float = _sampling(1.0)           # LL guidance scale (CHD)
+    n_guide_steps: int = _sampling(1)
+    t_stopgrad: int = _sampling(0)             # no guidance at classifier levels t < t_stopgrad
+    t_max: Optional[int] = _sampling(8)        # no guidance at classifier levels t > t_max (None: none)
+    schedule_mode: str = _sampling("async")    # CHD: "async" (T+1 rounds) or "sync" (2T rounds)
+    parallel: str = _sampling("threads")       # async rounds: "threads" (concurrent HL and LL) or "serial"
+    intra_op_threads: Optional[int] = _sampling(None)   # torch threads in a threaded round (None: cores // 2)
+    trace: bool = _sampling(True)              # run the HL / LL denoisers as torch.jit traces when planning
 
-    SAMPLING_FIELDS = ("classifier", "lambda_g", "lambda_x", "n_guide_steps", "t_stopgrad", "t_max",
-                       "schedule_mode", "parallel", "intra_op_threads", "trace")
+    LABEL_FIELDS = ("name", "budget")
 
     def __post_init__(self):
         if self.kind not in ("bhd", "chd"):
@@ -364,47 +306,59 @@ class HierConfig:
         return (self.n_subgoals - 1) * (self.h - 1) + 1
 
     @property
-    def ll_conditioning(self) -> str:
-        """How the LL is trained: "inpaint" / "inpaint+cond" (BHD, and CHD's "hl_x0": clean
-        endpoints inpainted, and with ``ll_endpoint_cond`` also given as the cond vector),
-        "noisy_subgoals" or "noisy_subgoals+endpoints" (CHD)."""
+    def ll_input(self) -> str:
+        """What the trained LL reads: ``"inpaint"`` (BHD's LL, also CHD's ``"hl_x0"``: the clean
+        pair inpainted in training), ``"cond"`` or ``"cond+inpaint"`` (CHD's noisy pair)."""
         if self.kind == "bhd" or self.ll_subgoal_input == "hl_x0":
-            return "inpaint+cond" if self.ll_endpoint_cond else "inpaint"
-        return "noisy_subgoals+endpoints" if self.ll_subgoal_input == "cond+inpaint" else "noisy_subgoals"
+            return "inpaint"
+        return self.ll_subgoal_input
 
-    def hl_key(self) -> HLTrainConfig:
-        return HLTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
-                             n_diffusion_steps=self.n_diffusion_steps, predict=self.predict,
-                             schedule=self.schedule, dim=self.hl_dim, dim_mults=tuple(self.hl_dim_mults),
-                             batch_size=self.batch_size, lr=self.lr, lr_warmup=self.lr_warmup,
-                             train_steps=self.train_steps, snapshot_every=self.snapshot_every,
-                             ema_decay=self.ema_decay, seed=self.seed, model_format=self.model_format)
+    @property
+    def ll_cond_vector(self) -> bool:
+        """Whether the LL network takes the 8-value subgoal pair as a cond vector."""
+        return self.ll_input != "inpaint" or self.ll_endpoint_cond
 
-    def ll_key(self) -> LLTrainConfig:
-        return LLTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
-                             n_diffusion_steps=self.n_diffusion_steps, predict=self.predict,
-                             schedule=self.schedule,
-                             conditioning=self.ll_conditioning,
-                             dim=self.ll_dim, dim_mults=tuple(self.ll_dim_mults), batch_size=self.ll_batch_size,
-                             lr=self.lr, lr_warmup=self.lr_warmup, train_steps=self.train_steps,
-                             snapshot_every=self.snapshot_every, ema_decay=self.ema_decay, seed=self.seed,
-                             model_format=self.model_format)
+    def derived_key_entries(self, component: str, mode: Optional[str] = None) -> dict:
+        """The key entries computed from the ``derived`` fields (and the classifier ``mode``)."""
+        if component == LL:
+            return {"ll_input": self.ll_input, "cond_vector": self.ll_cond_vector}
+        if component == CLS:
+            return {"mode": mode, "goal_input": bool(self.cls_goal_input) and mode == "segment"}
+        return {}
 
-    def classifier_key(self, mode: Optional[str] = None) -> Optional[ClassifierTrainConfig]:
-        """The key of the classifier ``mode`` (default: this config's); None for ``"none"``."""
-        mode = self.classifier if mode is None else mode
-        if mode not in CLASSIFIER_MODES:
-            raise ValueError(f"unknown classifier mode {mode!r}; choose one of {CLASSIFIER_MODES}")
-        if mode == "none":
-            return None
-        return ClassifierTrainConfig(data=self.data, n_subgoals=self.n_subgoals, h=self.h,
-                                     n_diffusion_steps=self.n_diffusion_steps, schedule=self.schedule,
-                                     mode=mode, reward_threshold=self.reward_threshold,
-                                     goal_input=bool(self.cls_goal_input) and mode == "segment", dim=self.cls_dim,
-                                     dim_mults=tuple(self.cls_dim_mults), hidden=self.cls_hidden,
-                                     batch_size=self.cls_batch_size, lr=self.lr,
-                                     train_steps=self.cls_train_steps, ema_decay=self.ema_decay,
-                                     seed=self.seed, model_format=self.model_format)
+    def key(self, component: str, mode: Optional[str] = None) -> Optional[dict]:
+        """The cache key of a trained component (``"hl"``, ``"ll"`` or ``"classifier"`` with its
+        ``mode``, default this config's; None for classifier ``"none"``): every model field whose
+        metadata names the component, under its key name, plus :meth:`derived_key_entries`."""
+        if component not in ALL:
+            raise ValueError(f"unknown component {component!r}; choose one of {ALL}")
+        if component == CLS:
+            mode = self.classifier if mode is None else mode
+            if mode not in CLASSIFIER_MODES:
+                raise ValueError(f"unknown classifier mode {mode!r}; choose one of {CLASSIFIER_MODES}")
+            if mode == "none":
+                return None
+        out = {}
+        for f in dataclasses.fields(self):
+            meta = f.metadata
+            if component in meta.get("key", ()) and not meta.get("derived"):
+                value = getattr(self, f.name)
+                out[meta.get("as") or f.name] = tuple(value) if isinstance(value, list) else value
+        out.update(self.derived_key_entries(component, mode))
+        return out
+
+    def hl_key(self) -> dict:
+        return self.key(HL)
+
+    def ll_key(self) -> dict:
+        return self.key(LL)
+
+    def classifier_key(self, mode: Optional[str] = None) -> Optional[dict]:
+        return self.key(CLS, mode)
+
+
+HierConfig.SAMPLING_FIELDS = tuple(f.name for f in dataclasses.fields(HierConfig) if f.metadata.get("sampling"))
+HierConfig.MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(HierConfig) if "key" in f.metadata)
 
 
 def _hier(kind: str, maze: str, budget: str) -> HierConfig:

@@ -66,12 +66,21 @@ def _check_T(T):
 
 @dataclass
 class Posterior:
-    """Mean, variance and log-variance of a Gaussian reverse step, plus the x0 estimate."""
+    """Mean, variance and log-variance of a Gaussian reverse step, plus the x0 estimate.
+
+    ``var`` is beta_tilde_t (0 at t = 1); ``log_var`` is its log clipped at t = 1 to
+    beta_tilde_2, DDPM's and Diffuser's convention, and the noise of a step is drawn with it."""
 
     mean: Tensor
     var: Tensor
     log_var: Tensor
     x0: Tensor
+
+    @property
+    def guide_var(self) -> Tensor:
+        """Sigma_t that scales a guidance gradient, exp(log_var) (Diffuser's choice): unlike
+        ``var`` it is not 0 at t = 1, so the last reverse step can still be guided."""
+        return torch.exp(self.log_var)
 
 
 class GaussianDiffusion:
@@ -124,6 +133,12 @@ class GaussianDiffusion:
         )
         for k, v in self._f64.items():
             setattr(self, k, v.to(dtype))
+
+    @classmethod
+    def for_config(cls, cfg, device="cpu") -> "GaussianDiffusion":
+        """The schedule a planner config asks for (its ``n_diffusion_steps``, ``schedule`` and
+        ``predict``), with its tensors on ``device``."""
+        return cls(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict).to(device)
 
     def to(self, device) -> "GaussianDiffusion":
         """Move the schedule tensors to ``device`` (e.g. "cuda"), in place; returns self."""
@@ -209,31 +224,57 @@ class GaussianDiffusion:
         return self.q_posterior(x0, x_t, t)
 
     # -- reverse process ------------------------------------------------------------------------
+    def step(self, post: Posterior, t: Union[int, Tensor], *, guide=None, mean: Optional[Tensor] = None,
+             noise: Optional[Tensor] = None, generator: Optional[torch.Generator] = None,
+             condition=None) -> "ReverseStep":
+        """The stepping primitive every sampler of the book uses: x_{t-1} ~ N(mu, Sigma_t), inpainted.
+
+        ``post`` is the step's posterior (:meth:`p_mean_variance` of the denoiser's output).
+        The mean mu is ``post.mean``, moved by ``guide(mean, post.guide_var, t) -> mean`` (one
+        level's classifier guidance, e.g. :class:`chdlite.guidance.ValueGuide`) or replaced by
+        ``mean`` when the guidance was computed elsewhere (CHD's coupled gradients move both
+        levels' means at once); never both. Noise: ``noise`` (drawn from ``generator`` if None),
+        scaled by exp(log_var / 2) and not added at t = 1. ``condition`` (an Inpaint) is
+        re-applied to the result. Returns a :class:`ReverseStep` (``x`` = x_{t-1}).
+
+        ========  ==========  ==========================================
+        Symbol    Shape       Description
+        ========  ==========  ==========================================
+        post      [B, ...]    posterior of x_{t-1} given x_t
+        t         int or [B]  the step, 1..T
+        noise     [B, ...]    z ~ N(0, I)
+        x         [B, ...]    x_{t-1}
+        ========  ==========  ==========================================
+        """
+        if guide is not None and mean is not None:
+            raise ValueError("give step() a guide or a guided mean, not both")
+        tt = self._t(t, post.mean)
+        if mean is None:
+            mean = post.mean if guide is None else guide(post.mean, post.guide_var, tt)
+        x_prev = self.add_noise(mean, post.log_var, tt, generator, noise)
+        if condition is not None:
+            x_prev = condition(x_prev)
+        return ReverseStep(x=x_prev, t=tt, mean=mean, var=post.var, x0=post.x0)
+
     def reverse_step(self, denoiser: Denoiser, x_t: Tensor, t: Union[int, Tensor],
                      generator: Optional[torch.Generator] = None, condition=None, guide=None,
                      noise: Optional[Tensor] = None) -> "ReverseStep":
-        """One reverse step x_t -> x_{t-1} ~ N(mu_theta + guidance, Sigma_t).
+        """One reverse step x_t -> x_{t-1}: call the denoiser, then :meth:`step`.
 
         Args:
             denoiser: ``f(x_t, t)``; x_t: ``[B, ...]``; t: int or ``[B]`` in 1..T.
             condition: an inpainting condition (``chdlite.guidance.Inpaint``) re-applied to the
                 result, or None.
             guide: a guidance object ``g(mean, var, t) -> mean`` (``chdlite.guidance.ValueGuide``)
-                that shifts the mean, or None.
+                that shifts the mean, with var = ``Posterior.guide_var``; or None.
             noise: the Gaussian draw (sampled from ``generator`` if None). No noise is added at t=1.
         Returns a :class:`ReverseStep` with ``x`` (= x_{t-1}) and the step's posterior.
         """
         tt = self._t(t, x_t)
         with torch.no_grad():
             out = denoiser(x_t, tt)
-        post = self.p_mean_variance(out, x_t, tt)
-        mean = post.mean
-        if guide is not None:
-            mean = guide(mean, post.var, tt)
-        x_prev = self.add_noise(mean, post.log_var, tt, generator, noise)
-        if condition is not None:
-            x_prev = condition(x_prev)
-        return ReverseStep(x=x_prev, t=tt, mean=mean, var=post.var, x0=post.x0)
+        return self.step(self.p_mean_variance(out, x_t, tt), tt, guide=guide, noise=noise, generator=generator,
+                         condition=condition)
 
     def add_noise(self, mean: Tensor, log_var: Tensor, t: Tensor,
                   generator: Optional[torch.Generator] = None, noise: Optional[Tensor] = None) -> Tensor:
@@ -248,7 +289,7 @@ class GaussianDiffusion:
         """The reverse chain one step at a time: yields the step from t=T down to t=1.
 
         x_T ~ N(0, I) of ``shape`` (or given), with the condition applied before the first step,
-        as inpainting requires. BHD and CHD interleave two of these chains.
+        as inpainting requires.
         """
         x = torch.randn(shape, generator=generator, dtype=self.dtype) if x_T is None else x_T
         if condition is not None:

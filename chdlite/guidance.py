@@ -67,6 +67,14 @@ class Inpaint:
     def __call__(self, x: Tensor) -> Tensor:
         return torch.where(self.mask, self.values.to(x.dtype), x)
 
+    def to(self, device) -> "Inpaint":
+        """The same condition with its mask and values on ``device`` (``at_indices`` builds on
+        the CPU); itself if they are there already."""
+        device = torch.device(device)
+        if self.mask.device == device:
+            return self
+        return Inpaint(self.mask.to(device), self.values.to(device))
+
     def mask_like(self, x: Tensor) -> Tensor:
         return torch.broadcast_to(self.mask, x.shape)
 
@@ -78,6 +86,16 @@ class Inpaint:
 
 
 ValueFn = Callable[[Tensor, Tensor], Tensor]
+
+
+def in_guidance_window(t, t_stopgrad: int, t_max: Optional[int]):
+    """Whether a step at classifier level t is guided: t_stopgrad <= t <= t_max (``t_max`` None:
+    no upper cut-off). ``t`` is an int (returns a bool) or a [B] tensor (returns a bool mask).
+    The one place that decides the guidance window, for :class:`ValueGuide` and CHD alike."""
+    on = t >= t_stopgrad
+    if t_max is not None:
+        on = on & (t <= t_max)
+    return on
 
 
 @dataclass
@@ -112,10 +130,7 @@ class ValueGuide:
 
     def active(self, t: Tensor) -> Tensor:
         """[B] float mask of the batch elements guided at step t."""
-        on = t >= self.t_stopgrad
-        if self.t_max is not None:
-            on = on & (t <= self.t_max)
-        return on.to(torch.float32)
+        return in_guidance_window(t, self.t_stopgrad, self.t_max).to(torch.float32)
 
     def gradient(self, x: Tensor, t: Tensor):
         """Value and its gradient with respect to x: returns ``(V [B], dV/dx [B, ...])``."""

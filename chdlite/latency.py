@@ -26,8 +26,11 @@ import torch
 import chdlite
 from chdlite import data as data_lib
 from chdlite.envs.maps import get_layout
+from chdlite.classifiers import build_classifier
+from chdlite.concurrency import trace_network
+from chdlite.domain import PAIR_DIM
 from chdlite.planners import bhd, chd, diffuser
-from chdlite.planners import hierarchy as H
+from chdlite.planners.hierarchy import build_hl, build_ll, levels
 
 
 def start_goal(maze: str):
@@ -51,7 +54,7 @@ def untrained(cfg_flat, cfg_bhd, cfg_chd):
     planners = {"flat": flat}
     for kind, cfg, mod, cls in (("bhd", cfg_bhd, bhd, bhd.BHDPlanner), ("chd", cfg_chd, chd, chd.CHDPlanner)):
         hl, ll, _ = mod.build(cfg)
-        classifiers = {m: H.build_classifier(cfg, m).eval() for m in ("hl", "segment", "trajectory")}
+        classifiers = {m: build_classifier(cfg, m).eval() for m in ("hl", "segment", "trajectory")}
         planners[kind] = cls(cfg, hl, ll, norm, classifiers)
     return planners
 
@@ -96,10 +99,9 @@ def component_costs(planner_chd, planner_bhd):
     tau_g = torch.randn(1, c.n_subgoals, 4, device=dev)
     tau_x = torch.randn(c.n_segments, c.h, 6, device=dev)
     s0, sg = tau_g[:, 0], tau_g[:, -1]
-    planner_chd.use_endpoints(s0, sg)
+    ctx = planner_chd.context(s0, sg)
     hl, ll, llb = planner_chd.hl_net(), planner_chd.ll_net(), planner_bhd.ll_net()
-    t1, tN = planner_chd._t(5, 1), planner_chd._t(5, c.n_segments)
-    pairs = H.subgoal_pairs(tau_g)
+    t1, tN = levels(5, 1, dev), levels(5, c.n_segments, dev)
     hl_cls = planner_bhd.classifiers["hl"]
 
     def hl_grad():
@@ -107,32 +109,31 @@ def component_costs(planner_chd, planner_bhd):
             x = tau_g.clone().requires_grad_(True)
             torch.autograd.grad(hl_cls(x, t1).sum(), x)
 
-    cond = lambda planner: (pairs,) if planner.ll.embed.cond_dim else ()
     with torch.no_grad():
         out = {"HL call": _median_call(lambda: hl(tau_g, t1)),
-               "LL call (CHD)": _median_call(lambda: ll(tau_x, tN, *cond(planner_chd))),
-               "LL call (BHD)": _median_call(lambda: llb(tau_x, tN, *cond(planner_bhd))),
-               "segment classifier grad": _median_call(lambda: planner_chd.coupled_gradients(tau_g, tau_x, 5)),
+               "LL call (CHD)": _median_call(lambda: ll(tau_x, tN, *planner_chd.ll_cond(tau_g))),
+               "LL call (BHD)": _median_call(lambda: llb(tau_x, tN, *planner_bhd.ll_cond(tau_g))),
+               "segment classifier grad": _median_call(lambda: planner_chd.coupled_gradients(tau_g, tau_x, 5, ctx)),
                "HL classifier grad": _median_call(hl_grad)}
     return out
 
 
 def hl_call_cost(cfg, n: int = 50) -> float:
     """Median seconds of one traced HL call of an (untrained) HL network of ``cfg``, [1, K, 4]."""
-    net = H.build_hl(cfg).eval()
+    net = build_hl(cfg).eval()
     x, t = torch.zeros(1, cfg.n_subgoals, 4), torch.ones(1, dtype=torch.long)
-    traced = H.trace_network(net, x, t)
+    traced = trace_network(net, x, t)
     with torch.no_grad():
         return _median_call(lambda: traced(x, t), n)
 
 
 def ll_call_cost(cfg, n: int = 50) -> float:
     """Median seconds of one traced LL call over all N segments, [N, h, 6] (+ the [N, 8] cond)."""
-    net = H.build_ll(cfg).eval()
+    net = build_ll(cfg).eval()
     ex = [torch.zeros(cfg.n_segments, cfg.h, 6), torch.ones(cfg.n_segments, dtype=torch.long)]
-    if net.embed.cond_dim:
-        ex.append(torch.zeros(cfg.n_segments, net.embed.cond_dim))
-    traced = H.trace_network(net, *ex)
+    if cfg.ll_cond_vector:
+        ex.append(torch.zeros(cfg.n_segments, PAIR_DIM))
+    traced = trace_network(net, *ex)
     with torch.no_grad():
         return _median_call(lambda: traced(*ex), n)
 
@@ -184,9 +185,9 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     if trace:
         # the flat planner gets the same execution engine as the hierarchical ones
         ex = [torch.zeros(1, cfg_flat.horizon, 6), torch.ones(1, dtype=torch.long)]
-        if p["flat"].net.embed.cond_dim:
-            ex.append(torch.zeros(1, p["flat"].net.embed.cond_dim))
-        p["flat"].net = H.trace_network(p["flat"].net, *ex)
+        if cfg_flat.endpoint_cond:
+            ex.append(torch.zeros(1, PAIR_DIM))
+        p["flat"].net = trace_network(p["flat"].net, *ex)
     known = [key for _, key, _ in ROWS]
     keys = known if keys is None else list(keys)
     bad = sorted(set(keys) - set(known))

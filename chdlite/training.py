@@ -112,6 +112,15 @@ class FitResult:
     seconds: float = 0.0            # wall-clock seconds of the loop
     threads: int = 1                # intra-op threads it ran with
 
+    def checkpoint_parts(self, normalizer) -> dict:
+        """What :func:`cached` expects a trainer to return: the keyword arguments of
+        :func:`save_checkpoint` other than path, kind and config. ``extra`` holds the data's
+        normaliser (every planner needs it to plan), the loss history, the training seconds and
+        the thread count."""
+        extra = {"normalizer": normalizer.state_dict(), "history": self.history, "train_seconds": self.seconds,
+                 "train_threads": self.threads}
+        return dict(modules=self.modules, ema=self.ema, extra=extra, snapshots=self.snapshots)
+
 
 LossFn = Callable[[int, torch.Generator], Dict[str, torch.Tensor]]
 
@@ -189,10 +198,16 @@ def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapsh
 # -- checkpoints --------------------------------------------------------------------------------
 
 def config_to_dict(config) -> dict:
-    """A dataclass config (possibly nested) as plain JSON-able data."""
-    if dataclasses.is_dataclass(config):
-        config = dataclasses.asdict(config)
-    return json.loads(json.dumps(config, sort_keys=True))
+    """A dataclass config, or a dict that holds dataclasses (a component's cache key), as plain
+    JSON-able data."""
+    def plain(v):
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return dataclasses.asdict(v)
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return json.loads(json.dumps(plain(config), sort_keys=True))
 
 
 def save_checkpoint(path, *, kind: str, config, modules: Dict[str, nn.Module], ema: Dict[str, nn.Module],

@@ -9,13 +9,15 @@ from torch import nn
 
 import chdlite
 from chdlite import data as data_lib
+from chdlite import classifiers, diagnostics, hierarchical_data
+from chdlite.concurrency import Concurrent
+from chdlite.diffusion import GaussianDiffusion
 from chdlite.planners import bhd, chd
-from chdlite.planners import hierarchy as H
 
 TINY = dict(train_steps=6, cls_train_steps=6, n_diffusion_steps=4, n_subgoals=3, h=8, hl_dim=8, hl_dim_mults=(1, 2),
             ll_dim=8, ll_dim_mults=(1, 2), cls_dim=8, cls_dim_mults=(1, 2), cls_hidden=16, batch_size=4,
             ll_batch_size=4, cls_batch_size=4, data=dict(n_steps=3000), t_max=None)
-OBS, GOAL = np.array([3.0, 1.0, 0.0, 0.0]), np.array([1.0, 1.0])
+OBS, GOAL = np.array([-1.0, -1.0, 0.0, 0.0]), np.array([1.0, 1.0])     # U-maze cells (3, 1) -> (1, 3)
 T, K, h = 4, 3, 8
 L = (K - 1) * (h - 1) + 1
 
@@ -59,7 +61,7 @@ def test_split_shares_endpoints_and_takes_boundary_states():
     # batched, numpy and torch alike; and the joined segments give the window back
     tg, tx = data_lib.hierarchical_split(torch.as_tensor(np.stack([w, w + 1])), 4, 5)
     assert tg.shape == (2, 4, 4) and tx.shape == (2, 3, 5, 6)
-    np.testing.assert_array_equal(H.join_segments(tx.reshape(6, 5, 6), 3)[1].numpy(), w + 1)
+    np.testing.assert_array_equal(hierarchical_data.join_segments(tx.reshape(6, 5, 6), 3)[1].numpy(), w + 1)
     with pytest.raises(ValueError, match="shape"):
         data_lib.hierarchical_split(w[:-1], 4, 5)
 
@@ -97,9 +99,9 @@ def test_segment_rewards_count_steps_before_the_goal():
 
 def test_chd_ll_training_batch_noises_pairs_one_level_less(cache):
     cfg = chdlite.configs.get("chd-umaze", **TINY)
-    hd = H.HierData(cfg)
-    d = H.build_diffusion(cfg)
-    x0, t, pair_t, cond = chd.ll_training_batch(cfg, d, hd, 64, torch.Generator().manual_seed(0))
+    hd = hierarchical_data.HierData(cfg)
+    d = GaussianDiffusion.for_config(cfg)
+    x0, t, pair_t, cond = hierarchical_data.noisy_pair_ll_batch(cfg, d, hd, 64, torch.Generator().manual_seed(0))
     assert x0.shape == (64, h, 6) and pair_t.shape == (64, 8)
     pair0 = torch.cat([x0[:, 0, :4], x0[:, -1, :4]], -1)
     one = t == 1                                 # level t - 1 = 0: the pair is clean
@@ -160,7 +162,7 @@ def test_sync_and_async_are_the_same_chain_without_a_classifier(planners):
 
 def test_chd_with_pair_inpainting_joins_segments_exactly(cache):
     c = chdlite.train(chdlite.configs.get("chd-umaze", **TINY, ll_subgoal_input="cond+inpaint"), progress=False)
-    assert c.payloads["ll"]["config"]["conditioning"] == "noisy_subgoals+endpoints"
+    assert c.payloads["ll"]["config"]["ll_input"] == "cond+inpaint"
     for mode in ("async", "sync"):
         p = c.with_options(schedule_mode=mode).plan(OBS, GOAL, seed=0)
         _check_plan(p, c)
@@ -186,16 +188,16 @@ def test_round_halves_really_run_concurrently():
         time.sleep(0.15)          # releases the GIL, like a traced network or a torch op
         return threading.get_ident()
 
-    pair = H.Concurrent("threads")
+    pair = Concurrent("threads")
     pair(nap, nap)                # start the worker
     t0 = time.perf_counter()
     a, b = pair(nap, nap)
     assert time.perf_counter() - t0 < 0.25 and a != b
     t0 = time.perf_counter()
-    a, b = H.Concurrent("serial")(nap, nap)
+    a, b = Concurrent("serial")(nap, nap)
     assert time.perf_counter() - t0 >= 0.3 and a == b
     before = torch.get_num_threads()
-    with H.Concurrent("threads", intra_op_threads=1).session():
+    with Concurrent("threads", intra_op_threads=1).session():
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == before
     pair.close()
@@ -320,41 +322,41 @@ def test_bhd_fills_given_subgoals_and_rejects_bad_ones(planners):
 
 def test_classifier_accuracy_reports_r2_per_level(planners):
     b, c = planners
-    r2 = H.classifier_accuracy(b, "hl", levels=[0, T], n=32)
+    r2 = diagnostics.classifier_accuracy(b, "hl", levels=[0, T], n=32)
     assert set(r2) == {0, T} and all(np.isfinite(v) and v <= 1.0 for v in r2.values())
     with pytest.raises(ValueError, match="not loaded"):
-        H.classifier_accuracy(b, "trajectory")
+        diagnostics.classifier_accuracy(b, "trajectory")
     with pytest.raises(ValueError, match="outside"):
-        H.classifier_accuracy(c, "segment", levels=[T + 1], n=8)
+        diagnostics.classifier_accuracy(c, "segment", levels=[T + 1], n=8)
 
 
 def test_segment_classifier_reads_the_goal_only_when_asked(cache):
     cfg = chdlite.configs.get("chd-umaze", **TINY)
     assert cfg.cls_goal_input
-    with_goal = H.build_classifier(cfg, "segment")
-    without = H.build_classifier(dataclasses.replace(cfg, cls_goal_input=False), "segment")
+    with_goal = classifiers.build_classifier(cfg, "segment")
+    without = classifiers.build_classifier(dataclasses.replace(cfg, cls_goal_input=False), "segment")
     assert with_goal.embed.cond_dim == 12 and without.embed.cond_dim == 8
     assert cfg.classifier_key("segment") != dataclasses.replace(cfg, cls_goal_input=False).classifier_key("segment")
     # the HL classifier never reads it (its input holds the goal already): same key either way
     assert cfg.classifier_key("hl") == dataclasses.replace(cfg, cls_goal_input=False).classifier_key("hl")
     tau_g = torch.randn(2, K, 4)
-    cond = H.segment_classifier_cond(tau_g, True)
+    cond = classifiers.segment_classifier_cond(tau_g, True)
     assert cond.shape == (2 * (K - 1), 12)
     torch.testing.assert_close(cond[:, 8:], tau_g[:, -1:].expand(2, K - 1, 4).reshape(-1, 4))
 
 
 def test_cond_diagnostics_need_the_cond_ll_and_measure_it(cache):
     faithful = chdlite.train(chdlite.configs.get("chd-umaze", **TINY, ll_subgoal_input="cond"), progress=False)
-    rel = chd.cond_reliance(faithful, levels=[1, T], n=16)
+    rel = diagnostics.cond_reliance(faithful, levels=[1, T], n=16)
     assert rel["levels"] == [1, T] and len(rel["alpha"]) == 2 and all(np.isfinite(rel["alpha"]))
-    adh = chd.subgoal_adherence(faithful, n=4, chain="forward")
+    adh = diagnostics.subgoal_adherence(faithful, n=4, chain="forward")
     assert adh["end_error"].shape == (4, K - 2) and adh["junction_gap"].shape == (4, K - 2)
     assert np.all(adh["end_error"] >= 0)
     with pytest.raises(ValueError, match="chain"):
-        chd.subgoal_adherence(faithful, chain="noisy")
+        diagnostics.subgoal_adherence(faithful, chain="noisy")
     default = chdlite.train(chdlite.configs.get("chd-umaze", **TINY), progress=False)
     with pytest.raises(ValueError, match="'cond' LL"):
-        chd.cond_reliance(default)
+        diagnostics.cond_reliance(default)
 
 
 def test_hierarchical_snapshots_give_earlier_planners(cache):
@@ -381,16 +383,68 @@ def test_with_options_leaves_the_original_planner_alone(planners):
     assert other.hl is c.hl and other.ll is c.ll          # the networks are shared, not copied
 
 
-def test_inpaint_writes_the_plans_endpoints_and_needs_them_first(planners):
+def test_plan_context_writes_the_plans_endpoints(planners):
     _, c = planners
-    fresh = chd.CHDPlanner(c.cfg, c.hl, c.ll, c.normalizer, c.classifiers)
     tau_g = torch.zeros(1, c.cfg.n_subgoals, 4)
     tau_x = torch.zeros(c.cfg.n_segments, c.cfg.h, 6)
-    with pytest.raises(RuntimeError, match="use_endpoints"):
-        fresh.inpaint(tau_g, tau_x)
     s0, sg = torch.full((1, 4), 0.25), torch.full((1, 4), -0.5)
-    fresh.use_endpoints(s0, sg)
-    g, x = fresh.inpaint(tau_g, tau_x)
+    g, x = c.context(s0, sg).inpaint(tau_g, tau_x)
     assert torch.equal(g[0, 0], s0[0]) and torch.equal(g[0, -1], sg[0])
     assert torch.equal(x[0, 0, :4], s0[0]) and torch.equal(x[-1, -1, :4], sg[0])
     assert float(x[1:-1].abs().sum()) == 0.0            # inner segments are left alone
+    assert not hasattr(c, "_cond_g") and not hasattr(c, "_cond_x")   # nothing per-plan on the planner
+
+
+def test_hooks_are_passed_in_not_patched(planners):
+    _, c = planners
+    seen = []
+
+    def my_hl_guidance(mean_g, var_g, dlogp_dg, t):
+        seen.append(t)
+        return c.guide_hl_async(mean_g, var_g, dlogp_dg, t)
+
+    mine = c.with_options(hl_guidance=my_hl_guidance, parallel="serial")
+    a, b = mine.plan(OBS, GOAL, seed=5), c.with_options(parallel="serial").plan(OBS, GOAL, seed=5)
+    np.testing.assert_array_equal(a.states, b.states)                   # the library's own step, passed in
+    assert seen and min(seen) >= 1 and "hl_guidance" not in c.hooks      # called; the original untouched
+    # a hook survives further options, None restores the planner's method
+    assert mine.with_options(lambda_x=0.5).hooks["hl_guidance"] is my_hl_guidance
+    assert "hl_guidance" not in mine.with_options(hl_guidance=None).hooks
+    # log_p receives inputs with the start and goal written in
+    starts = []
+
+    def my_log_p(tau_g, tau_x, s):
+        starts.append(tau_g[0, 0].clone())
+        return c.log_p_optimal(tau_g, tau_x, s)
+
+    q = c.with_options(log_p=my_log_p, parallel="serial").plan(OBS, GOAL, seed=5)
+    np.testing.assert_array_equal(q.states, b.states)
+    s0, _ = c.domain.endpoints(OBS, GOAL)
+    assert starts and all(torch.equal(v, s0[0]) for v in starts)
+    with pytest.raises(TypeError, match="hooks"):
+        c.with_options(guide_ll=lambda *a: a[0])
+    with pytest.raises(TypeError, match="hooks"):
+        planners[0].with_options(hl_guidance=my_hl_guidance)             # BHD has no such hook
+
+
+def test_one_planner_plans_from_two_threads(planners):
+    _, c = planners
+    c = c.with_options(parallel="serial")
+    want = {s: c.plan(OBS, GOAL, seed=s).states for s in range(4)}
+    got, errors = {}, []
+
+    def work(seeds):
+        try:
+            for s in seeds:
+                got[s] = c.plan(OBS, GOAL, seed=s).states
+        except Exception as e:          # noqa: BLE001 (reported below)
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(seeds,)) for seeds in ([0, 1], [2, 3])]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not errors
+    for s in range(4):
+        np.testing.assert_allclose(got[s], want[s], atol=1e-6)

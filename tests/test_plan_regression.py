@@ -7,6 +7,11 @@ before the library's refactor into classifiers / concurrency / domain modules an
 stepping primitive (issue 11) and stay as a regression test: a change that alters what a seed
 plans must say so by updating a pin, in a commit that explains why.
 
+One change of a pin so far, on purpose: the four ``chd-cond*`` cases (CHD's noisy-pair LLs). Their
+trainer used to build a throwaway HL network before the LL, which moved the LL's initial weights
+along torch's global generator; the unified LL trainer builds only the LL, as BHD's always did.
+With that one line put back, all seventeen plans match the pins recorded before the refactor.
+
 ``python tests/test_plan_regression.py`` prints the current hashes in the form of ``PINS``.
 """
 import hashlib
@@ -53,10 +58,10 @@ PINS = {
     "chd-hlx0-none": "000cf5955ec55918",
     "chd-hlx0-lambda_g0": "caf4ae6d7437bf19",
     "chd-hlx0-2steps-stopgrad1": "dd4b42fc62f2c883",
-    "chd-cond-segment-async": "8a182f02e8fccf44",
-    "chd-cond-segment-sync": "8f0861add75c07bd",
-    "chd-condinpaint-segment-async": "8e874dd69ef5a91d",
-    "chd-condinpaint-segment-sync": "43753e97922561ef",
+    "chd-cond-segment-async": "4069fcfc9025a839",
+    "chd-cond-segment-sync": "3466ba731fc2d844",
+    "chd-condinpaint-segment-async": "43179f627e13ee45",
+    "chd-condinpaint-segment-sync": "9cd0607c93e0d36b",
 }
 
 

@@ -13,16 +13,9 @@ from __future__ import annotations
 import gymnasium
 
 from chdlite.envs.expert import WaypointExpert
-from chdlite.envs.maps import (EPISODE_STEPS, GOAL_CELLS, MAPS, MAZE_NAMES, MazeLayout,
+from chdlite.envs.maps import (ENV_IDS, EPISODE_STEPS, GOAL_CELLS, MAPS, MAZE_NAMES, MazeLayout,
                                get_layout)
 from chdlite.envs.maze import GOAL_THRESHOLD, PymunkMazeEnv
-
-ENV_IDS = {
-    "umaze": "chdlite/PymunkMaze-UMaze-v0",
-    "medium": "chdlite/PymunkMaze-Medium-v0",
-    "large": "chdlite/PymunkMaze-Large-v0",
-}
-"""Registered Gymnasium id per maze name."""
 
 
 def _register() -> None:

@@ -60,6 +60,10 @@ GOAL_CELLS = {"umaze": (1, 1), "medium": (6, 6), "large": (7, 9)}
 EPISODE_STEPS = {"umaze": 300, "medium": 600, "large": 800}
 """D4RL / PointMaze episode lengths."""
 
+ENV_IDS = {"umaze": "chdlite/PymunkMaze-UMaze-v0", "medium": "chdlite/PymunkMaze-Medium-v0",
+           "large": "chdlite/PymunkMaze-Large-v0"}
+"""The Gymnasium id of the pymunk twin of each named maze (registered by ``chdlite.envs``)."""
+
 MAZE_NAMES = tuple(MAPS)
 
 

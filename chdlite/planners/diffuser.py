@@ -15,31 +15,18 @@ import torch
 from chdlite import data as data_lib
 from chdlite.configs import DiffuserConfig
 from chdlite.diffusion import GaussianDiffusion
+from chdlite.domain import PAIR_DIM, STATE_DIM, TRANSITION_DIM, MazeDomain, transitions
 from chdlite.guidance import Inpaint
 from chdlite.nets import TemporalUnet
-from chdlite.planners.base import Plan, check_plan_inputs
+from chdlite.planners.base import Plan
 from chdlite.training import cached, fit, seed_everything
-
-STATE_DIM, ACTION_DIM = 4, 2
-TRANSITION_DIM = STATE_DIM + ACTION_DIM
-
-
-def transitions(demos) -> np.ndarray:
-    """All demonstration steps as rows (x, y, vx, vy, ax, ay): [N, 6]."""
-    return np.concatenate([demos.observations, demos.actions], axis=1)
-
-
-def state_normalizer(normalizer: "data_lib.Normalizer") -> "data_lib.Normalizer":
-    """The state part (first 4 dimensions) of a trajectory normaliser."""
-    return data_lib.Normalizer(normalizer.mins[:STATE_DIM], normalizer.maxs[:STATE_DIM])
 
 
 def build(cfg: DiffuserConfig):
     """The network and the diffusion schedule of a config."""
     net = TemporalUnet(cfg.horizon, TRANSITION_DIM, dim=cfg.dim, dim_mults=cfg.dim_mults,
-                       cond_dim=2 * STATE_DIM if cfg.endpoint_cond else 0)
-    diffusion = GaussianDiffusion(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict)
-    return net, diffusion
+                       cond_dim=PAIR_DIM if cfg.endpoint_cond else 0)
+    return net, GaussianDiffusion.for_config(cfg)
 
 
 def endpoint_condition(start: torch.Tensor, goal: torch.Tensor, horizon: int) -> Inpaint:
@@ -62,8 +49,8 @@ def make_denoiser(net: TemporalUnet, cfg: DiffuserConfig, cond: Inpaint):
     With ``cfg.endpoint_cond`` the network also receives the inpainted start and goal as a flat
     vector added to its time embedding. This is our addition to Diffuser, not the paper's: a pure
     inpainting model has to carry the endpoint information through the convolutions from the
-    two ends of the horizon, and on a CPU budget it learns to do so late and suddenly (the
-    calibration in anchors.md); giving the same information to every layer removes that wait.
+    two ends of the horizon, which takes many training steps to learn; giving the same
+    information to every layer shortens that (chapter 3 trains both).
     Inpainting is still applied, so the endpoints stay exact. ``endpoint_cond=False`` is plain
     Diffuser (the full budget, and an exercise of chapter 3).
     """
@@ -74,11 +61,22 @@ def make_denoiser(net: TemporalUnet, cfg: DiffuserConfig, cond: Inpaint):
 
 
 class DiffuserPlanner:
-    """Plans with a trained (EMA) temporal U-Net; ``plan()`` returns a :class:`Plan`."""
+    """Plans with a trained (EMA) temporal U-Net.
+
+    ==============================  ===========  ==============================================
+    ``plan(obs, goal_xy, seed)``    Shape        Description
+    ==============================  ===========  ==============================================
+    obs                             (4,)         start state (x, y, vx, vy), env units
+    goal_xy                         (2,)         goal position (the goal state has zero velocity)
+    -> ``Plan.states``              [H, 4]       the planned states, H = ``cfg.horizon``
+    -> ``Plan.actions``             [H, 2]       planned actions
+    ==============================  ===========  ==============================================
+    """
 
     def __init__(self, cfg: DiffuserConfig, net: TemporalUnet, diffusion: GaussianDiffusion,
                  normalizer: "data_lib.Normalizer", history: Optional[dict] = None, checkpoint: Optional[dict] = None):
         self.cfg, self.net, self.diffusion, self.normalizer = cfg, net.eval(), diffusion, normalizer
+        self.domain = MazeDomain(cfg.data.maze, normalizer)
         self.history = history or {}
         self.checkpoint = checkpoint
 
@@ -91,14 +89,10 @@ class DiffuserPlanner:
         return make_denoiser(self.net, self.cfg, cond)
 
     def condition_for(self, obs, goal_xy, batch: int = 1) -> Inpaint:
-        obs, goal_xy = check_plan_inputs(obs, goal_xy)
-        goal_state = np.array([goal_xy[0], goal_xy[1], 0.0, 0.0])
-        states = state_normalizer(self.normalizer)
-        s0 = states.normalize(obs[None])
-        sg = states.normalize(goal_state[None])
-        s0 = torch.as_tensor(s0, dtype=torch.float32).expand(batch, -1)
-        sg = torch.as_tensor(sg, dtype=torch.float32).expand(batch, -1)
-        return endpoint_condition(s0, sg, self.horizon)
+        """The endpoint condition of a plan request (refused with a ValueError where the domain
+        cannot plan it), for ``batch`` samples."""
+        s0, sg = self.domain.endpoints(obs, goal_xy)
+        return endpoint_condition(s0.expand(batch, -1), sg.expand(batch, -1), self.horizon)
 
     @torch.no_grad()
     def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False) -> Plan:
@@ -112,11 +106,11 @@ class DiffuserPlanner:
         shape = (1, self.horizon, TRANSITION_DIM)
         out = self.diffusion.sample(self.denoiser_for(cond), shape, generator=g, condition=cond, return_frames=return_frames)
         x0, frames = out if return_frames else (out, None)
-        traj = self.normalizer.unnormalize(x0[0].numpy())
+        states, actions = self.domain.decode(x0[0])
         info = {}
         if frames is not None:
             info["frames"] = self.normalizer.unnormalize(frames[:, 0].numpy())
-        return Plan(states=traj[:, :STATE_DIM], actions=traj[:, STATE_DIM:], subgoals=None, info=info)
+        return Plan(states=states, actions=actions, subgoals=None, info=info)
 
     @classmethod
     def from_checkpoint(cls, cfg: DiffuserConfig, payload: dict, use_ema: bool = True, snapshot: Optional[int] = None):
@@ -161,9 +155,7 @@ def _train(cfg: DiffuserConfig, progress: bool = True) -> dict:
     res = fit({"net": net}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
               snapshot_every=cfg.snapshot_every, desc=f"train {cfg.name}", progress=progress,
               lr_warmup=cfg.lr_warmup)
-    extra = {"normalizer": normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds,
-             "train_threads": res.threads}
-    return dict(modules=res.modules, ema=res.ema, extra=extra, snapshots=res.snapshots)
+    return res.checkpoint_parts(normalizer)
 
 
 def train(cfg: DiffuserConfig, retrain: bool = False, progress: bool = True) -> DiffuserPlanner:

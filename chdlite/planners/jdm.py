@@ -21,11 +21,11 @@ import torch
 from chdlite import data as data_lib
 from chdlite.configs import JDMConfig
 from chdlite.diffusion import GaussianDiffusion
-from chdlite.guidance import Inpaint
+from chdlite.domain import STATE_DIM, TRANSITION_DIM, MazeDomain
+from chdlite.hierarchical_data import subgoal_condition
 from chdlite.nets import MLPDenoiser, TemporalUnet
-from chdlite.planners.base import Plan, check_plan_inputs
-from chdlite.planners.diffuser import (STATE_DIM, TRANSITION_DIM, endpoint_condition, state_normalizer,
-                                      training_data)
+from chdlite.planners.base import Plan
+from chdlite.planners.diffuser import endpoint_condition, training_data
 from chdlite.training import cached, fit, seed_everything
 
 
@@ -40,13 +40,7 @@ def build(cfg: JDMConfig):
     K, H = cfg.n_subgoals, cfg.horizon
     hl = MLPDenoiser(K, STATE_DIM, hidden=cfg.hl_hidden, depth=3, cond_dim=H * TRANSITION_DIM)
     ll = TemporalUnet(H, TRANSITION_DIM, dim=cfg.dim, dim_mults=cfg.dim_mults, cond_dim=K * STATE_DIM)
-    diffusion = GaussianDiffusion(cfg.n_diffusion_steps, schedule=cfg.schedule, predict=cfg.predict)
-    return hl, ll, diffusion
-
-
-def subgoal_condition(start: torch.Tensor, goal: torch.Tensor, K: int) -> Inpaint:
-    """Inpaint the first subgoal with the start state and the last with the goal: [B, K, 4]."""
-    return Inpaint.at_indices((start.shape[0], K, STATE_DIM), {0: start, -1: goal})
+    return hl, ll, GaussianDiffusion.for_config(cfg)
 
 
 class JDMPlanner:
@@ -56,16 +50,14 @@ class JDMPlanner:
         self.cfg, self.hl, self.ll, self.diffusion, self.normalizer = cfg, hl.eval(), ll.eval(), diffusion, normalizer
         self.history = history or {}
         self.checkpoint = checkpoint
+        self.domain = MazeDomain(cfg.data.maze, normalizer)
         self.index = subgoal_indices(cfg.horizon, cfg.n_subgoals)
 
     @torch.no_grad()
     def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False) -> Plan:
-        obs, goal_xy = check_plan_inputs(obs, goal_xy)
+        s0, sg = self.domain.endpoints(obs, goal_xy)
         g = torch.Generator().manual_seed(int(seed))
         cfg, d = self.cfg, self.diffusion
-        states = state_normalizer(self.normalizer)
-        s0 = torch.as_tensor(states.normalize(obs[None]), dtype=torch.float32)
-        sg = torch.as_tensor(states.normalize(np.array([[goal_xy[0], goal_xy[1], 0.0, 0.0]])), dtype=torch.float32)
         cond_g = subgoal_condition(s0, sg, cfg.n_subgoals)
         cond_x = endpoint_condition(s0, sg, cfg.horizon)
         tau_g = cond_g(torch.randn((1, cfg.n_subgoals, STATE_DIM), generator=g))
@@ -83,13 +75,12 @@ class JDMPlanner:
             if return_frames:
                 frames_g.append(tau_g)
                 frames_x.append(tau_x)
-        traj = self.normalizer.unnormalize(tau_x[0].numpy())
-        subgoals = states.unnormalize(tau_g[0].numpy())
+        states, actions = self.domain.decode(tau_x[0])
         info = {"subgoal_index": self.index}
         if return_frames:
             info["frames"] = self.normalizer.unnormalize(torch.cat(frames_x).numpy())
-            info["subgoal_frames"] = states.unnormalize(torch.cat(frames_g).numpy())
-        return Plan(states=traj[:, :STATE_DIM], actions=traj[:, STATE_DIM:], subgoals=subgoals, info=info)
+            info["subgoal_frames"] = self.domain.decode_states(torch.cat(frames_g))
+        return Plan(states=states, actions=actions, subgoals=self.domain.decode_states(tau_g[0]), info=info)
 
     @classmethod
     def from_checkpoint(cls, cfg: JDMConfig, payload: dict, use_ema: bool = True):
@@ -125,9 +116,7 @@ def _train(cfg: JDMConfig, progress: bool = True) -> dict:
 
     res = fit({"hl": hl, "ll": ll}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen,
               ema_decay=cfg.ema_decay, desc=f"train {cfg.name}", progress=progress, lr_warmup=cfg.lr_warmup)
-    extra = {"normalizer": normalizer.state_dict(), "history": res.history, "train_seconds": res.seconds,
-             "train_threads": res.threads}
-    return dict(modules=res.modules, ema=res.ema, extra=extra, snapshots=res.snapshots)
+    return res.checkpoint_parts(normalizer)
 
 
 def train(cfg: JDMConfig, retrain: bool = False, progress: bool = True) -> JDMPlanner:

@@ -34,21 +34,28 @@ def cache_dir() -> Path:
     return path
 
 
-def _canonical(obj):
+def plain(obj, strict: bool = True):
+    """``obj`` as plain JSON data: dataclasses to dicts, tuples and arrays to lists, numpy scalars
+    to Python numbers.
+
+    ``strict`` (for hashing, :func:`config_hash`): a dataclass also records its type name, keys
+    must be strings, a float that is a whole number becomes an int (1 and 1.0 must hash alike),
+    and a non-finite float or an unknown type raises TypeError. Lenient (for results files): keys
+    become strings, a non-finite float becomes None (strict JSON has no NaN), an unknown object
+    its ``repr``."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {"__dataclass__": type(obj).__name__,
-                **{f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)}}
+        head = {"__dataclass__": type(obj).__name__} if strict else {}
+        return {**head, **{f.name: plain(getattr(obj, f.name), strict) for f in dataclasses.fields(obj)}}
     if isinstance(obj, dict):
-        out = {}
-        for k, v in obj.items():
-            if not isinstance(k, str):
-                raise TypeError(f"config_hash needs string keys, got key {k!r} ({type(k).__name__})")
-            out[k] = _canonical(v)
-        return out
+        if strict:
+            bad = [k for k in obj if not isinstance(k, str)]
+            if bad:
+                raise TypeError(f"config_hash needs string keys, got key {bad[0]!r} ({type(bad[0]).__name__})")
+        return {str(k): plain(v, strict) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_canonical(v) for v in obj]
+        return [plain(v, strict) for v in obj]
     if isinstance(obj, np.ndarray):
-        return [_canonical(v) for v in obj.tolist()]
+        return plain(obj.tolist(), strict)
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
     if isinstance(obj, (int, np.integer)):
@@ -56,20 +63,23 @@ def _canonical(obj):
     if isinstance(obj, (float, np.floating)):
         f = float(obj)
         if not math.isfinite(f):
-            raise TypeError(f"config_hash cannot hash the non-finite float {f}")
-        # Equal values must hash alike whether given as 1 or 1.0.
-        return int(f) if f.is_integer() else f
+            if strict:
+                raise TypeError(f"config_hash cannot hash the non-finite float {f}")
+            return None
+        return int(f) if strict and f.is_integer() else f
     if obj is None or isinstance(obj, str):
         return obj
-    raise TypeError(f"config_hash cannot hash a {type(obj).__name__} ({obj!r}); use dataclasses, "
-                    f"dicts, lists, numbers, strings or None")
+    if strict:
+        raise TypeError(f"config_hash cannot hash a {type(obj).__name__} ({obj!r}); use dataclasses, "
+                        f"dicts, lists, numbers, strings or None")
+    return repr(obj)
 
 
 def config_hash(obj) -> str:
     """First 16 hex characters of the sha256 of a canonical JSON of a dataclass or dict."""
     if not (isinstance(obj, dict) or (dataclasses.is_dataclass(obj) and not isinstance(obj, type))):
         raise TypeError(f"config_hash expects a dataclass instance or a dict, got {type(obj).__name__}")
-    text = json.dumps(_canonical(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    text = json.dumps(plain(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 

@@ -2,11 +2,13 @@
 
 ``get(name, budget=...)`` returns a frozen dataclass. ``budget="default"`` is sized so every
 chapter runs in minutes on a 2-core CPU; ``budget="full"`` gives the paper-scale settings
-(Table 5 of the paper and Diffuser's maze2d configs, see ``shared/notes/anchors.md``). The
-environment variable ``CHDLITE_BUDGET`` sets the budget for a whole notebook run.
+(Table 5 of the paper and the maze2d configs of Diffuser's public code). The environment
+variable ``CHDLITE_BUDGET`` sets the budget for a whole notebook run.
 
-Every field takes part in the cache key (``chdlite.training.checkpoint_path``), the data
-settings included, so changing anything retrains.
+Every field of a flat planner's config takes part in its cache key
+(``chdlite.training.checkpoint_path``), the data settings included, so changing anything
+retrains; a hierarchical config's model fields build the keys of its components
+(:meth:`HierConfig.key`) and its sampling fields none.
 """
 from __future__ import annotations
 
@@ -34,8 +36,9 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
-class DiffuserConfig:
-    """The flat Diffuser planner (Janner et al. 2022) and its training recipe."""
+class TrajectoryConfig:
+    """What the planners over one whole trajectory [H, 6] share (Diffuser, JDM): the data, the
+    horizon H, the diffusion schedule, the temporal U-Net and its training recipe."""
 
     name: str
     budget: str
@@ -46,7 +49,6 @@ class DiffuserConfig:
     schedule: str = "cosine"
     dim: int = 32
     dim_mults: Tuple[int, ...] = (1, 2, 4)
-    endpoint_cond: bool = False    # also feed the inpainted start and goal to every layer (see diffuser.py)
     batch_size: int = 32
     lr: float = 2e-4
     lr_warmup: int = 0
@@ -55,7 +57,7 @@ class DiffuserConfig:
     seed: int = 0
     snapshot_every: int = 0        # keep EMA snapshots for a learning curve (0: none)
     model_format: int = MODEL_FORMAT
-    kind: str = "diffuser"
+    kind: str = "trajectory"
 
     @property
     def env_id(self) -> str:
@@ -63,39 +65,27 @@ class DiffuserConfig:
 
 
 @dataclass(frozen=True)
-class JDMConfig:
+class DiffuserConfig(TrajectoryConfig):
+    """The flat Diffuser planner (Janner et al. 2022) and its training recipe."""
+
+    endpoint_cond: bool = False    # also feed the inpainted start and goal to every layer (see diffuser.py)
+    kind: str = "diffuser"
+
+
+@dataclass(frozen=True)
+class JDMConfig(TrajectoryConfig):
     """The joint diffusion model (Sec. 3.1): subgoals tau^g and trajectory tau^x, each denoiser
     conditioned on the other level."""
 
-    name: str
-    budget: str
-    data: DataConfig
-    horizon: int = 128
     n_subgoals: int = 5
-    n_diffusion_steps: int = 32
-    predict: str = "x0"
-    schedule: str = "cosine"
-    dim: int = 32
-    dim_mults: Tuple[int, ...] = (1, 2, 4)
     hl_hidden: int = 256
-    batch_size: int = 32
-    lr: float = 2e-4
-    lr_warmup: int = 0
     train_steps: int = 2000
-    ema_decay: float = 0.995
-    seed: int = 0
-    snapshot_every: int = 0
-    model_format: int = MODEL_FORMAT
     kind: str = "jdm"
-
-    @property
-    def env_id(self) -> str:
-        return ENV_IDS[self.data.maze]
 
 
 def _diffuser(maze: str, budget: str) -> DiffuserConfig:
     if budget == "full":
-        # Diffuser's maze2d settings (anchors.md): horizon / steps 128/64, 256/256, 384/256;
+        # Diffuser's public maze2d settings: horizon / steps 128/64, 256/256, 384/256;
         # channels 32 x (1, 4, 8); lr 2e-4; batch 32; the full D4RL-size stream.
         horizon, T = {"umaze": (128, 64), "medium": (256, 256), "large": (384, 256)}[maze]
         return DiffuserConfig(name=f"diffuser-{maze}", budget=budget,
@@ -104,9 +94,9 @@ def _diffuser(maze: str, budget: str) -> DiffuserConfig:
                               lr=2e-4, train_steps=200_000, snapshot_every=20_000)
     # CPU recipe (chapter 3): a horizon that fits the demonstrations' pace (~43 steps per maze
     # unit; the U-maze's farthest start is 6 units from the goal), the endpoints as a global
-    # condition, 32 steps, lr 1e-3 with warm-up, 24 base channels. Measured on the U-maze: 95-100 %
-    # success after 900-1200 steps, so the U-maze trains 900 (chapter 3's time budget); the Medium
-    # and Large horizons are scaled the same way but not yet tuned, and keep 1200.
+    # condition, 32 steps, lr 1e-3 with warm-up, 24 base channels. The U-maze trains 900 steps
+    # (chapter 3 draws its learning curve); the Medium and Large horizons are scaled the same way
+    # but not yet tuned, and keep 1200.
     horizon = {"umaze": 192, "medium": 384, "large": 512}[maze]
     return DiffuserConfig(name=f"diffuser-{maze}", budget=budget, data=DataConfig(maze=maze),
                           horizon=horizon, n_diffusion_steps=32, endpoint_cond=True, dim=24, lr=1e-3, lr_warmup=200,

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from chdlite.cache import atomic_write, cache_dir, config_hash
 from chdlite.envs.expert import WaypointExpert
 from chdlite.envs.maps import EPISODE_STEPS, get_layout
-from chdlite.envs.maze import PymunkMazeEnv
+from chdlite.envs.maze import PymunkMazeEnv, nonnegative_float
 
 FORMAT_VERSION = 1
 """Version of the ``.npz`` demonstration format; bump it when the layout or recipe changes."""
@@ -103,12 +103,7 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
     """
     n_steps = _positive_int(n_steps, "n_steps")
     seed = _int(seed, "seed")
-    try:
-        action_noise = float(action_noise)
-    except (TypeError, ValueError):
-        raise ValueError(f"action_noise must be a number, got {action_noise!r}") from None
-    if not math.isfinite(action_noise) or action_noise < 0:
-        raise ValueError(f"action_noise must be finite and >= 0, got {action_noise}")
+    action_noise = nonnegative_float(action_noise, "action_noise")
     layout = get_layout(maze)
     if max_segment_steps is None:
         max_segment_steps = EPISODE_STEPS.get(layout.name, 300)

@@ -64,7 +64,7 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from chdlite.cache import atomic_write
+from chdlite.cache import atomic_write, plain
 
 SCHEMA = 1
 METHODS = ("diffuser", "bhd", "chd")
@@ -93,26 +93,9 @@ class ResultsError(ValueError):
 
 # ----------------------------------------------------------------------------- small helpers
 def jsonable(obj):
-    """``obj`` as plain JSON data: dataclasses to dicts, tuples and arrays to lists, numpy
-    scalars to Python numbers, non-finite floats to None (strict JSON has no NaN)."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return jsonable(dataclasses.asdict(obj))
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if obj is None or isinstance(obj, str):
-        return obj
-    return repr(obj)
+    """``obj`` as plain JSON data for a results file (``cache.plain``, lenient: non-finite floats
+    to None, unknown objects to their repr)."""
+    return plain(obj, strict=False)
 
 
 def _now() -> str:

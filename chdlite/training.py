@@ -39,9 +39,8 @@ def train_threads() -> int:
     """Intra-op torch threads for training: ``$CHDLITE_TRAIN_THREADS``, else min(2, cores).
 
     The chapters plan with one thread (two planner threads of a CHD round must not each spawn
-    a thread team), but a training step's convolutions are large enough to share: two threads
-    make a Diffuser step about 1.5x faster on the book's 2-core machine. Two is the most we
-    measured; set the variable to use more, or to 1 on a machine busy with other work (a
+    a thread team), but a training step's convolutions are large enough to share between two
+    threads. Set the variable to use more, or to 1 on a machine busy with other work (a
     thread team that shares its cores with another busy process can run several times slower
     than one thread). The count may change the order of float sums, so checkpoints trained with
     different counts can differ in the last bits."""
@@ -152,7 +151,7 @@ def fit(modules: Dict[str, nn.Module], loss_fn: LossFn, *, steps: int, lr: float
 def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapshot_every, desc, log_every,
          progress, lr_warmup) -> FitResult:
     params = [p for m in modules.values() for p in m.parameters()]
-    # the fused CPU kernel: ~4x faster than the per-parameter loop on our ~150-tensor nets
+    # the fused CPU kernel: one pass over all parameters instead of a loop over ~150 tensors
     opt = torch.optim.Adam(params, lr=lr, fused=True)
     ema = {k: EMA(m, ema_decay) for k, m in modules.items()}
     history: Dict[str, List[float]] = {"step": []}

@@ -219,3 +219,46 @@ def test_pyproject_agrees_with_environment():
     jt = project["tool"]["jupytext"]
     assert jt["formats"] == "ipynb,md:myst"
     assert "-jupytext.text_representation.jupytext_version" in jt["notebook_metadata_filter"]
+
+
+# ---------------------------------------------------------------- (e) the README's equation table
+
+def _equation_table_references():
+    """(path, name) for every name the README's equation table places in a library file."""
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    rows = [ln for ln in _section(text, "Where each equation of the paper lives").splitlines()
+            if ln.startswith("|") and "`" in ln]
+    out = []
+    for row in rows:
+        code = row.split("|")[3]
+        code = re.sub(r"\([^()]*\)", "", code)            # asides in parentheses name options, not code
+        for part in code.split(";"):
+            ticks = re.findall(r"`([^`]+)`", part)
+            if not ticks or not ticks[0].endswith(".py"):
+                continue
+            out += [(ticks[0], name) for name in ticks[1:]]
+    return out
+
+
+def test_readme_equation_table_points_at_code_that_exists():
+    import importlib
+    import inspect
+
+    refs = _equation_table_references()
+    assert len(refs) > 30, f"the equation table names too little code ({len(refs)} references)"
+    missing = []
+    for path, name in refs:
+        assert (REPO / path).is_file(), f"the README's equation table names {path}, which does not exist"
+        if not path.startswith("chdlite/"):
+            continue
+        module = importlib.import_module(path[:-3].replace("/", "."))
+        obj = module
+        try:
+            for attr in name.split("."):
+                obj = getattr(obj, attr)
+        except AttributeError:
+            # a method named without its class: any class defined in the module may hold it
+            classes = [c for _, c in inspect.getmembers(module, inspect.isclass) if c.__module__ == module.__name__]
+            if not any(hasattr(c, name) for c in classes):
+                missing.append(f"{path}: {name}")
+    assert not missing, f"the README's equation table names code that does not exist: {missing}"

@@ -9,8 +9,8 @@ same point mass is a pymunk circle with infinite moment, pushed each step by the
 with the maze walls as static unit boxes (one per wall cell). pymunk clears ``body.force``
 after every step, so the force is set anew before each one.
 
-Two differences from MuJoCo, both small (see ``chdlite.envs.twin``: expert returns agree to
-well under 1 %):
+Two differences from MuJoCo, both small (``chdlite.envs.twin`` compares the expert's returns in
+both worlds; chapter 2 shows the comparison):
 
 * pymunk moves a body with its velocity from before the step's force is applied (MuJoCo's
   Euler uses the velocity after), so the position lags by at most a * dt^2 = 0.0024 per step.
@@ -91,11 +91,11 @@ class PymunkMazeEnv(gym.Env):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; valid tasks are {list(TASKS)}")
         self.task = task
-        self.position_noise_range = _nonneg_float(position_noise_range, "position_noise_range")
+        self.position_noise_range = nonnegative_float(position_noise_range, "position_noise_range")
         if self.position_noise_range >= 0.5 - RADIUS:
             raise ValueError(f"position_noise_range must be below {0.5 - RADIUS} so a start can "
                              f"never touch a wall, got {self.position_noise_range}")
-        self.velocity_noise = _nonneg_float(velocity_noise, "velocity_noise")
+        self.velocity_noise = nonnegative_float(velocity_noise, "velocity_noise")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unsupported render_mode {render_mode!r}; use None or 'rgb_array'")
         self.render_mode = render_mode
@@ -368,7 +368,9 @@ def _check_action(action):
     return a0, a1
 
 
-def _nonneg_float(v, name: str) -> float:
+def nonnegative_float(v, name: str) -> float:
+    """``v`` as a finite float >= 0, or a ValueError naming ``name`` (shared by the env and the
+    demonstration generator)."""
     try:
         f = float(v)
     except (TypeError, ValueError):

@@ -37,19 +37,8 @@ def build(cfg: HierConfig):
 
 
 class BHDPlanner(H.HierPlanner):
-    """BHD: HL subgoals first (optionally guided by the HL classifier), then the LL segments.
-
-    ==============================  ===========  ==============================================
-    ``plan(obs, goal_xy, seed)``    Shape        Description
-    ==============================  ===========  ==============================================
-    obs                             (4,)         start state (x, y, vx, vy), env units
-    goal_xy                         (2,)         goal position (the goal state has zero velocity)
-    -> ``Plan.states``              [L, 4]       L = (K-1)(h-1)+1 states through the subgoals
-    -> ``Plan.actions``             [L, 2]       planned actions
-    -> ``Plan.subgoals``            [K, 4]       tau^g_0, first = start, last = goal
-    -> ``Plan.info["rounds"]``      int          2T sequential network rounds
-    ==============================  ===========  ==============================================
-    """
+    """BHD: HL subgoals first (optionally guided by the HL classifier), then the LL segments;
+    ``plan()`` as in :class:`~chdlite.planners.hierarchy.HierPlanner`, 2T sequential rounds."""
 
     kind = "bhd"
 

@@ -83,19 +83,8 @@ class PlanContext:
 
 
 class CHDPlanner(H.HierPlanner):
-    """CHD: HL and LL denoised together, coupled by the segment-wise classifier.
-
-    ==============================  ===========  ==============================================
-    ``plan(obs, goal_xy, seed)``    Shape        Description
-    ==============================  ===========  ==============================================
-    obs                             (4,)         start state (x, y, vx, vy), env units
-    goal_xy                         (2,)         goal position (the goal state has zero velocity)
-    -> ``Plan.states``              [L, 4]       L = (K-1)(h-1)+1 joined segment states
-    -> ``Plan.actions``             [L, 2]       planned actions
-    -> ``Plan.subgoals``            [K, 4]       tau^g_0, first = start, last = goal
-    -> ``Plan.info["rounds"]``      int          T+1 (async) or 2T (sync) sequential rounds
-    ==============================  ===========  ==============================================
-    """
+    """CHD: HL and LL denoised together, coupled by the segment-wise classifier; ``plan()`` as in
+    :class:`~chdlite.planners.hierarchy.HierPlanner`, T+1 (async) or 2T (sync) sequential rounds."""
 
     kind = "chd"
     HOOKS = ("hl_guidance", "log_p")

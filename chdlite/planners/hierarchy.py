@@ -165,6 +165,19 @@ class HierPlanner:
     returns a planner that shares the trained networks and differs only in how it samples (an
     ablation without retraining); a subclass's ``HOOKS`` name the functions a caller may pass in
     the same way (e.g. CHD's ``hl_guidance=fn``). A planner keeps no per-plan state on itself.
+
+    ==============================  ===========  ==============================================
+    ``plan(obs, goal_xy, seed)``    Shape        Description
+    ==============================  ===========  ==============================================
+    obs                             (4,)         start state (x, y, vx, vy), env units
+    goal_xy                         (2,)         goal position (the goal state has zero velocity)
+    -> ``Plan.states``              [L, 4]       L = (K-1)(h-1)+1 joined segment states
+    -> ``Plan.actions``             [L, 2]       planned actions
+    -> ``Plan.subgoals``            [K, 4]       tau^g_0, first = start, last = goal
+    -> ``Plan.info["rounds"]``      int          sequential network rounds of the plan
+    ==============================  ===========  ==============================================
+
+    A start or goal outside the maze or in a wall is refused (``MazeDomain.endpoints``).
     """
 
     kind = "hier"

@@ -51,6 +51,17 @@ def report(res: dict) -> None:
     print(f"CHD sync / async threads (guided)        {s['chd_sync'] / s['chd']:.3f}")
     print(f"ideal-overlap floor of CHD/BHD for these networks (T+1) max(HL, LL) / (T (HL + LL)) = "
           f"{res['floor']:.3f}  (HL/LL cost {hl_c / ll_c:.2f}; 0.516 needs HL = LL)")
+    f = res["floors"]
+    print("\n# measured async ratio beside the ideal-overlap floor of the same run's call costs "
+          "(chdlite.latency.ideal_seconds)")
+    for label, measured, floor in (("unguided", s["chd0"] / s["bhd0"], f["unguided"]),
+                                   ("guided", s["chd"] / s["bhd"], f["guided"])):
+        print(f"CHD/BHD {label:9s} measured {measured:.3f}   floor {floor:.3f}   above the floor by "
+              f"{measured - floor:+.3f}")
+    seg, hlc = res["costs"]["segment classifier grad"], res["costs"]["HL classifier grad"]
+    if seg > max(hl_c, ll_c) / 2:
+        print(f"# the segment classifier's gradient ({1e3 * seg:.2f} ms) is a large part of a guided round: a "
+              f"smaller classifier net, fewer guided levels (t_max) or n_guide_steps = 1 would cut it")
 
 
 def main(argv=None):

@@ -26,6 +26,7 @@ import torch
 import chdlite
 from chdlite import data as data_lib
 from chdlite.envs.maps import get_layout
+from chdlite.guidance import in_guidance_window
 from chdlite.classifiers import build_classifier
 from chdlite.concurrency import trace_network
 from chdlite.domain import PAIR_DIM
@@ -151,6 +152,26 @@ def balanced_hl_dim(cfg, dims=(32, 48, 64, 72, 80, 88, 96, 112, 128, 160), mults
     return best, costs, ll_c
 
 
+def ideal_seconds(cfg, costs: dict, guided: bool) -> dict:
+    """The critical path of one plan, from the cost of one call of each network: {"bhd", "chd"}.
+
+    BHD runs T HL steps (each guided one adds ``n_guide_steps`` HL-classifier gradients) and then
+    T LL steps. CHD-async runs round 1 (one HL call), T-1 rounds in which the HL call overlaps
+    the LL call followed by the coupled classifier's gradients (those need only the round's input
+    and the LL's output, so a guided round costs max(c_HL, c_LL + n c_cls)), and a last LL round
+    (plus its gradients where level 0 is guided). Everything else a plan does (noise,
+    inpainting, Python) is left out, so a measured latency lies above its ideal."""
+    T, n = cfg.n_diffusion_steps, cfg.n_guide_steps
+    c_g, c_x = costs["HL call"], costs["LL call (CHD)"]
+    c_xb = costs.get("LL call (BHD)", c_x)
+    c_cls, c_hl_cls = costs["segment classifier grad"], costs["HL classifier grad"]
+    window = lambda t: guided and n > 0 and bool(in_guidance_window(t, cfg.t_stopgrad, cfg.t_max))
+    bhd = sum(c_g + (n * c_hl_cls if window(t) and cfg.lambda_g else 0.0) for t in range(T, 0, -1)) + T * c_xb
+    chd = c_g + sum(max(c_g, c_x + (n * c_cls if window(t) else 0.0)) for t in range(T - 1, 0, -1))
+    chd += c_x + (n * c_cls if window(0) and cfg.lambda_x else 0.0)
+    return {"bhd": bhd, "chd": chd}
+
+
 def configs_for(maze: str, T: int = 32, budget=None, **hier_overrides):
     """(flat, bhd, chd) configs with the same T; the flat net is the hierarchical LL's net over L."""
     cfg_bhd = chdlite.configs.get(f"bhd-{maze}", budget, n_diffusion_steps=T, **hier_overrides)
@@ -175,7 +196,9 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     """Time the rows of :data:`ROWS` (all, or those whose key is in ``keys``; the component costs
     need "bhd" and "chd") on one far start of ``maze``; returns a dict with
     ``rows`` [(name, key, seconds, rounds, classifier_calls)], ``seconds`` {key: s},
-    ``costs`` (one call of each network) and ``floor`` (the ideal-overlap CHD/BHD ratio)."""
+    ``costs`` (one call of each network), ``floor`` (the ideal-overlap CHD/BHD ratio of two
+    equal-length chains, (T+1) max(c_HL, c_LL) / (T (c_HL + c_LL))) and ``floors`` (the exact
+    ideal ratios, unguided and guided, of :func:`floors`)."""
     if plans < 1:
         raise ValueError(f"plans must be >= 1, got {plans}")
     cfg_flat, cfg_bhd, cfg_chd = configs_for(maze, T, budget, **hier_overrides)
@@ -208,4 +231,16 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
             "rows": [(name, key, timed[key][0], timed[key][1].get("rounds", T), timed[key][1].get("classifier_calls", 0))
                      for name, _, key in rows],
             "seconds": {key: sec for key, (sec, _) in timed.items()}, "costs": costs,
-            "floor": (T + 1) * max(hl_c, ll_c) / (T * (hl_c + ll_c)), "threads": torch.get_num_threads()}
+            "floor": (T + 1) * max(hl_c, ll_c) / (T * (hl_c + ll_c)), "threads": torch.get_num_threads(),
+            "floors": floors(cfg_chd, costs)}
+
+
+def floors(cfg_chd, costs: dict) -> dict:
+    """The ideal-overlap CHD/BHD ratios of :func:`ideal_seconds`: {"unguided", "guided"}; the
+    guided one compares CHD's segment classifier with BHD's HL classifier at the config's
+    guidance settings."""
+    out = {}
+    for name, guided in (("unguided", False), ("guided", True)):
+        ideal = ideal_seconds(cfg_chd, costs, guided)
+        out[name] = ideal["chd"] / ideal["bhd"]
+    return out

@@ -19,6 +19,7 @@ def test_measure_counts_the_rounds_of_each_schedule():
     assert all(s > 0 for s in res["seconds"].values())
     # the ideal-overlap floor lies between (T+1)/2T (equal costs) and (T+1)/T (one level free)
     assert (T + 1) / (2 * T) - 1e-9 <= res["floor"] <= (T + 1) / T
+    assert set(res["floors"]) == {"unguided", "guided"} and all(0 < v < 2 for v in res["floors"].values())
     calls = {key: c for _, key, _, _, c in res["rows"]}
     assert calls["chd0"] == 0 and calls["bhd0"] == 0
 
@@ -55,3 +56,21 @@ def test_measure_can_time_a_subset_of_rows():
         latency.measure("umaze", T=2, plans=1, keys=["chd"], **TINY)
     with pytest.raises(ValueError, match="keys must be among"):
         latency.measure("umaze", T=2, plans=1, keys=["bhd", "chd", "fast"], **TINY)
+
+
+def test_ideal_seconds_follow_the_schedules():
+    cfg = latency.configs_for("umaze", 4, None, **TINY)[2]
+    import dataclasses
+    cfg = dataclasses.replace(cfg, t_max=None, t_stopgrad=0, n_guide_steps=1, lambda_g=1.0, lambda_x=1.0)
+    costs = {"HL call": 1.0, "LL call (CHD)": 3.0, "LL call (BHD)": 3.0, "segment classifier grad": 0.5,
+             "HL classifier grad": 0.25}
+    T = 4
+    un = latency.ideal_seconds(cfg, costs, guided=False)
+    assert un == {"bhd": T * (1.0 + 3.0), "chd": 1.0 + (T - 1) * 3.0 + 3.0}
+    g = latency.ideal_seconds(cfg, costs, guided=True)
+    # BHD: every HL step guided; CHD: the gradient sits behind the LL call in rounds 2..T and the last round
+    assert g["bhd"] == T * (1.0 + 0.25) + T * 3.0
+    assert g["chd"] == 1.0 + (T - 1) * (3.0 + 0.5) + (3.0 + 0.5)
+    # an HL slower than LL + classifier hides the gradient completely
+    slow_hl = dict(costs, **{"HL call": 5.0})
+    assert latency.ideal_seconds(cfg, slow_hl, guided=True)["chd"] == 5.0 + (T - 1) * 5.0 + 3.5

@@ -182,20 +182,30 @@ class CHDPlanner(H.HierPlanner):
             return False
         return bool(in_guidance_window(s, c.t_stopgrad, c.t_max))
 
-    def _coupled_steps(self, tau_g: Tensor, x: Tensor, s: int, ctx: PlanContext, mean_g=None, var_g=None,
-                       var_x=None):
-        """``n_guide_steps`` gradient steps of the coupled classifier at (tau_g, x), level s: with
-        ``mean_g`` the HL mean moves (``hl_guidance``, Eqs. 10-11), with ``var_x`` the LL mean x
-        moves (:meth:`guide_ll`) and the next gradient is taken at the moved x.
-        Returns (mean_g, x, classifier calls)."""
-        hl_guidance = self.hooks.get("hl_guidance", self.guide_hl_async)
+    def _coupled_steps(self, tau_g: Tensor, x: Tensor, s: int, ctx: PlanContext, var_x=None):
+        """``n_guide_steps`` gradient steps of the coupled classifier at (tau_g, x), level s. With
+        ``var_x`` the LL mean x moves (:meth:`guide_ll`) and the next gradient is taken at the
+        moved x. Returns (x, [d log p / d tau^g of each step]); the HL mean is moved afterwards
+        by :meth:`_guide_hl` with these gradients. None of this needs the HL call of the round
+        (the gradient is taken at the round's input tau^g_t), so in an async round it runs right
+        after the LL call, beside the HL call."""
+        dgs = []
         for _ in range(self.cfg.n_guide_steps):
             _, dg, dx = self.coupled_gradients(tau_g, x, s, ctx)
-            if mean_g is not None and self.cfg.lambda_g:
-                mean_g = hl_guidance(mean_g, var_g, dg, s)
+            dgs.append(dg)
             if var_x is not None and self.cfg.lambda_x:
                 x = self.guide_ll(x, var_x, dx, ctx)
-        return mean_g, x, self.cfg.n_guide_steps
+        return x, dgs
+
+    def _guide_hl(self, mean_g: Tensor, var_g: Tensor, dgs, s: int) -> Tensor:
+        """The HL mean moved by ``hl_guidance`` (default :meth:`guide_hl_async`, Eqs. 10-11) once per
+        classifier gradient in ``dgs``, in their order."""
+        if not self.cfg.lambda_g:
+            return mean_g
+        hl_guidance = self.hooks.get("hl_guidance", self.guide_hl_async)
+        for dg in dgs:
+            mean_g = hl_guidance(mean_g, var_g, dg, s)
+        return mean_g
 
     def _hl_guide(self, ctx: PlanContext) -> Optional[ValueGuide]:
         """The ``"hl"`` ablation: BHD's HL-only classifier on the HL mean (no LL guidance)."""
@@ -239,9 +249,9 @@ class CHDPlanner(H.HierPlanner):
     def _sample_async(self, z: H.Noise, ctx: PlanContext):
         """Algorithm 2, the reordering of Eq. 9. Round 1: tau^g_{T-1} from tau^g_T (P^g_T). Rounds
         2..T, for t = T-1..1 (P^{g,x}_{t-1}): the HL call mu_theta_g(tau^g_t, t) and the LL call
-        mu_theta_x(tau^x_{t+1}, g_t, t+1) run concurrently; then the classifier at
-        (tau^g_t, mu_theta_x), level t, moves both means (Eqs. 10-11 and App. D.2); noise;
-        inpaint. Round T+1 (P^x_0): tau^x_0 from tau^x_1 given tau^g_0, with LL guidance at
+        mu_theta_x(tau^x_{t+1}, g_t, t+1) run concurrently, the classifier at (tau^g_t,
+        mu_theta_x), level t, right after the LL call in the LL's thread; its gradients move both
+        means (Eqs. 10-11 and App. D.2); noise; inpaint. Round T+1 (P^x_0): tau^x_0 from tau^x_1 given tau^g_0, with LL guidance at
         level 0. T+1 sequential rounds."""
         c, d, T = self.cfg, self.diffusion, self.diffusion.T
         cond_g, cond_x = ctx.cond_g, ctx.cond_x
@@ -259,14 +269,21 @@ class CHDPlanner(H.HierPlanner):
             frames_g.append(tau_g)
             for t in range(T - 1, 0, -1):                            # rounds 2..T
                 g_t, g_up, x0_up = tau_g, g_prev, x0_prev
-                (post_g, mean_g), post_x = pair(lambda: self.hl_step_mean(g_t, t, hl_guide, ctx),
-                                                lambda: self.ll_step_mean(tau_x, t + 1, g_t, g_up, x0_up))
+                guided = self.coupled_active(t)
+
+                def ll_half():
+                    # the LL call, then the classifier at (tau^g_t, mu_theta_x), level t: both need
+                    # only the round's input, so they run beside the HL call
+                    post = self.ll_step_mean(tau_x, t + 1, g_t, g_up, x0_up)
+                    if not guided:
+                        return post, post.mean, []
+                    return (post, *self._coupled_steps(g_t, post.mean, t, ctx, var_x=post.guide_var))
+
+                (post_g, mean_g), (post_x, mean_x, dgs) = pair(
+                    lambda: self.hl_step_mean(g_t, t, hl_guide, ctx), ll_half)
                 g_prev, x0_prev = g_t, post_g.x0
-                mean_x = post_x.mean
-                if self.coupled_active(t):
-                    mean_g, mean_x, n = self._coupled_steps(g_t, mean_x, t, ctx, mean_g=mean_g,
-                                                            var_g=post_g.guide_var, var_x=post_x.guide_var)
-                    n_cls += n
+                mean_g = self._guide_hl(mean_g, post_g.guide_var, dgs, t)
+                n_cls += len(dgs)
                 tau_g = d.step(post_g, t, mean=mean_g, noise=z.z_g[t], condition=cond_g).x
                 tau_x = d.step(post_x, t + 1, mean=mean_x, noise=z.z_x[t + 1], condition=cond_x).x
                 frames_g.append(tau_g)
@@ -275,8 +292,8 @@ class CHDPlanner(H.HierPlanner):
             post_x = self.ll_step_mean(tau_x, 1, tau_g, g_prev, tau_g)
             mean_x = post_x.mean
             if self.coupled_active(0) and c.lambda_x:
-                _, mean_x, n = self._coupled_steps(tau_g, mean_x, 0, ctx, var_x=post_x.guide_var)
-                n_cls += n
+                mean_x, dgs = self._coupled_steps(tau_g, mean_x, 0, ctx, var_x=post_x.guide_var)
+                n_cls += len(dgs)
             tau_x = self._finish(tau_g, d.step(post_x, 1, mean=mean_x, noise=z.z_x[1], condition=cond_x).x)
             frames_x.append(tau_x)
         info = {"rounds": T + 1, "hl_calls": T, "ll_calls": T,
@@ -299,16 +316,17 @@ class CHDPlanner(H.HierPlanner):
         for t in range(T, 0, -1):
             post_g, mean_g = self.hl_step_mean(tau_g, t, hl_guide, ctx)
             if self.coupled_active(t) and c.lambda_g:
-                mean_g, _, n = self._coupled_steps(tau_g, tau_x, t, ctx, mean_g=mean_g, var_g=post_g.guide_var)
-                n_cls += n
+                _, dgs = self._coupled_steps(tau_g, tau_x, t, ctx)
+                mean_g = self._guide_hl(mean_g, post_g.guide_var, dgs, t)
+                n_cls += len(dgs)
             g_up = tau_g
             tau_g = d.step(post_g, t, mean=mean_g, noise=z.z_g[t], condition=cond_g).x
             # "hl_x0": the LL step t reads x0_theta_g(tau^g_t); the last one the final tau^g_0
             post_x = self.ll_step_mean(tau_x, t, tau_g, g_up, tau_g if t == 1 else post_g.x0)
             mean_x = post_x.mean
             if self.coupled_active(t - 1) and c.lambda_x:
-                _, mean_x, n = self._coupled_steps(tau_g, mean_x, t - 1, ctx, var_x=post_x.guide_var)
-                n_cls += n
+                mean_x, dgs = self._coupled_steps(tau_g, mean_x, t - 1, ctx, var_x=post_x.guide_var)
+                n_cls += len(dgs)
             tau_x = d.step(post_x, t, mean=mean_x, noise=z.z_x[t], condition=cond_x).x
             if t == 1:
                 tau_x = self._finish(tau_g, tau_x)

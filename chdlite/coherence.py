@@ -91,7 +91,9 @@ def plan_coherence(plan: Plan, layout: MazeLayout, step: float = 0.05) -> dict:
     ``plan.states``               [L, 4]  (x, y, vx, vy), env units; only x, y are used
     ``plan.subgoals``             [K, 4]  hierarchical subgoals (row 0 start, K-1 goal) or None
     ``info["subgoal_index"]``     [K]     indices of the subgoals in ``plan.states``
-    ``info["segment_frames"]``    [T+1, N, h, >=2]  denoising chain of the segments, N = K-1
+    ``info["segments"]``          [N, h, >=2]  the final unjoined segments, N = K-1 (BHD, CHD)
+    ``info["segment_frames"]``    [T+1, N, h, >=2]  their denoising chain (read when
+                                          ``segments`` is absent)
     ``path_length``               float   sum of consecutive xy distances
     ``largest_jump``              float   largest consecutive xy distance
     ``states_in_walls``           float   fraction of states in a wall cell or off the map
@@ -99,7 +101,7 @@ def plan_coherence(plan: Plan, layout: MazeLayout, step: float = 0.05) -> dict:
     ``crosses_wall``              bool    a consecutive pair's straight line meets a wall cell
     ``subgoals_in_walls``         int     inner subgoals (rows 1..K-2) in walls; None if flat
     ``junction_gap``              float   max xy gap, end of segment i to start of segment i+1,
-                                          in the last frame; None without ``segment_frames``
+                                          of the final segments; None without them
     ``subgoal_gap``               float   max xy distance of subgoal k to states[index[k]];
                                           None if flat or without ``subgoal_index``
     ============================  ======  ==================================================
@@ -128,8 +130,9 @@ def plan_coherence(plan: Plan, layout: MazeLayout, step: float = 0.05) -> dict:
                 raise ValueError(f"info['subgoal_index'] must hold {len(sub)} integer indices in "
                                  f"[0, {len(xy) - 1}], got {idx.tolist()}")
             out["subgoal_gap"] = float(np.linalg.norm(sub - xy[idx], axis=1).max())
-    if info.get("segment_frames") is not None:
-        frames = np.asarray(info["segment_frames"], dtype=np.float64)
+    final = info.get("segments")
+    if final is not None or info.get("segment_frames") is not None:
+        frames = np.asarray(info["segment_frames"] if final is None else np.asarray(final)[None], dtype=np.float64)
         if frames.ndim != 4 or frames.shape[3] < 2 or frames.shape[2] < 1:
             raise ValueError(f"info['segment_frames'] must have shape [T+1, N, h, >=2], got {list(frames.shape)}")
         if sub is not None and frames.shape[1] != len(sub) - 1:

@@ -13,6 +13,7 @@ retrains; a hierarchical config's model fields build the keys of its components
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Optional, Tuple
@@ -204,6 +205,11 @@ class HierConfig:
       x0_theta_g(tau^g_t). BHD ignores the field.
     * ``ll_endpoint_cond`` (the inpainting LL of BHD and ``"hl_x0"``): the clean pair also enters
       as the cond vector.
+    * ``ll_cond_dropout`` (the noisy-pair LLs): in training the pair is dropped with this
+      probability (the cond vector then holds zeros and a 0 flag, else the pair and a 1 flag), so
+      the LL also learns a segment prior without it; ``ll_guidance_weight`` w then mixes the two
+      at sampling time, out = out_null + w (out_pair - out_null) (classifier-free guidance, Ho and
+      Salimans 2022; w = 1 is the plain conditional LL).
 
     Model fields: ``data``; ``n_subgoals`` K (N = K-1 segments); ``h`` states per segment
     (segment interval h-1); ``n_diffusion_steps`` T (HL and LL share one schedule); ``predict``
@@ -232,6 +238,7 @@ class HierConfig:
     ll_dim_mults: Tuple[int, ...] = _model((1, 2, 4), key=(LL,), as_="dim_mults")
     ll_subgoal_input: str = _model("cond", key=(LL,), derived=True)   # "cond" | "cond+inpaint" | "hl_x0"
     ll_endpoint_cond: bool = _model(True, key=(LL,), derived=True)
+    ll_cond_dropout: float = _model(0.0, key=(LL,))   # noisy-pair LL: P(pair dropped) in training (CFG)
     cls_goal_input: bool = _model(True, key=(CLS,), derived=True)
     cls_dim: int = _model(16, key=(CLS,), as_="dim")
     cls_dim_mults: Tuple[int, ...] = _model((1, 2, 4), key=(CLS,), as_="dim_mults")
@@ -259,6 +266,7 @@ class HierConfig:
     parallel: str = _sampling("threads")       # async rounds: "threads" (concurrent HL and LL) or "serial"
     intra_op_threads: Optional[int] = _sampling(None)   # torch threads in a threaded round (None: cores // 2)
     trace: bool = _sampling(True)              # run the HL / LL denoisers as torch.jit traces when planning
+    ll_guidance_weight: float = _sampling(1.0)  # classifier-free guidance weight w on the LL's pair (1: none)
 
     LABEL_FIELDS = ("name", "budget")
 
@@ -280,6 +288,17 @@ class HierConfig:
             raise ValueError(f"ll_subgoal_input must be one of {LL_SUBGOAL_INPUTS}, got {self.ll_subgoal_input!r}")
         if self.n_subgoals < 2 or self.h < 2:
             raise ValueError(f"need n_subgoals >= 2 and h >= 2, got {self.n_subgoals} and {self.h}")
+        if not 0.0 <= self.ll_cond_dropout < 1.0:
+            raise ValueError(f"ll_cond_dropout must be in [0, 1), got {self.ll_cond_dropout}")
+        if self.ll_cond_dropout > 0 and self.ll_input == "inpaint":
+            raise ValueError("ll_cond_dropout trains the noisy-pair LL for classifier-free guidance; the "
+                             f"inpainting LL (kind {self.kind!r}, ll_subgoal_input {self.ll_subgoal_input!r}) "
+                             "reads no noisy pair")
+        if not math.isfinite(self.ll_guidance_weight):
+            raise ValueError(f"ll_guidance_weight must be finite, got {self.ll_guidance_weight}")
+        if self.ll_guidance_weight != 1.0 and self.ll_cond_dropout == 0:
+            raise ValueError(f"ll_guidance_weight {self.ll_guidance_weight} needs an LL that also learned "
+                             "without its pair: train with ll_cond_dropout > 0")
 
     @property
     def env_id(self) -> str:

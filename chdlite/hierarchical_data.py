@@ -159,7 +159,10 @@ def noisy_pair_ll_batch(cfg, d: GaussianDiffusion, hd: HierData, B: int, g: torc
     Sec. 3.1). As at sampling time, the plan's start (i = 0: the pair's first half and the
     segment's first state) and goal (i = N-1: second half, last state) stay clean. The Inpaint
     overwrites entries of x_t that carry no loss: the plan's clean start / goal, and with
-    ``ll_subgoal_input="cond+inpaint"`` both endpoint states, set to the pair at x_t's level."""
+    ``ll_subgoal_input="cond+inpaint"`` both endpoint states, set to the pair at x_t's level.
+    With ``cfg.ll_cond_dropout`` p the cond is [B, 9]: the pair and a 1 flag, or, with
+    probability p, zeros and a 0 flag (the LL then also learns without its pair, for
+    classifier-free guidance)."""
     s = hd.draw_starts(B, g)
     i = torch.randint(0, cfg.n_segments, (B,), generator=g)
     t = torch.randint(1, d.T + 1, (B,), generator=g)
@@ -182,4 +185,7 @@ def noisy_pair_ll_batch(cfg, d: GaussianDiffusion, hd: HierData, B: int, g: torc
     else:
         mask[i == 0, 0, :STATE_DIM] = True
         mask[i == cfg.n_segments - 1, -1, :STATE_DIM] = True
+    if cfg.ll_cond_dropout > 0:
+        present = (torch.rand(B, generator=g) >= cfg.ll_cond_dropout).to(pair_t.dtype)[:, None]
+        pair_t = torch.cat([pair_t * present, present], dim=-1)
     return x0, t, pair_t, Inpaint(mask, values)

@@ -448,3 +448,33 @@ def test_one_planner_plans_from_two_threads(planners):
     assert not errors
     for s in range(4):
         np.testing.assert_allclose(got[s], want[s], atol=1e-6)
+
+
+def test_classifier_free_guidance_on_the_pair(cache):
+    cfg = chdlite.configs.get("chd-umaze", **TINY, ll_subgoal_input="cond", ll_cond_dropout=0.5)
+    hd = hierarchical_data.HierData(cfg)
+    d = GaussianDiffusion.for_config(cfg)
+    x0, t, cond, _ = hierarchical_data.noisy_pair_ll_batch(cfg, d, hd, 256, torch.Generator().manual_seed(0))
+    assert cond.shape == (256, 9)
+    flag = cond[:, -1]
+    assert set(flag.tolist()) == {0.0, 1.0} and 0.3 < float(flag.mean()) < 0.7     # about half dropped
+    assert float(cond[flag == 0].abs().sum()) == 0.0                                 # a dropped pair is zeros
+    c = chdlite.train(cfg, progress=False)
+    assert c.ll.embed.cond_dim == 9 and c.payloads["ll"]["config"]["ll_cond_dropout"] == 0.5
+    plain = c.with_options(classifier="none", parallel="serial")
+    a = plain.plan(OBS, GOAL, seed=1)
+    np.testing.assert_array_equal(a.states, plain.with_options(ll_guidance_weight=1.0).plan(OBS, GOAL, seed=1).states)
+    b = plain.with_options(ll_guidance_weight=3.0).plan(OBS, GOAL, seed=1)
+    _check_plan(b, c)
+    assert not np.allclose(a.states, b.states)
+    # w = 0 is the LL without its pair
+    tau_x = torch.randn(K - 1, h, 6)
+    tt = torch.full((K - 1,), 2)
+    tau_g = torch.randn(1, K, 4)
+    w0 = plain.with_options(ll_guidance_weight=0.0)
+    with torch.no_grad():
+        torch.testing.assert_close(w0.ll_output(tau_x, tt, tau_g), c.ll(tau_x, tt, torch.zeros(K - 1, 9)))
+    with pytest.raises(ValueError, match="ll_cond_dropout"):
+        chdlite.configs.get("chd-umaze", ll_subgoal_input="cond", ll_guidance_weight=2.0)
+    with pytest.raises(ValueError, match="inpainting LL"):
+        chdlite.configs.get("chd-umaze", ll_cond_dropout=0.2)          # the default "hl_x0" LL reads no noisy pair

@@ -50,10 +50,17 @@ def test_every_field_is_sampling_label_or_model():
 @pytest.mark.parametrize("kind", ["chd", "bhd"])
 def test_each_model_field_changes_a_key_and_each_sampling_field_none(kind):
     base = dataclasses.replace(configs.get("chd-umaze"), kind=kind, classifier="hl" if kind == "bhd" else "segment",
-                               ll_subgoal_input="cond")
+                               ll_subgoal_input="cond", ll_cond_dropout=0.1 if kind == "chd" else 0.0)
     before = _keys(base)
+    # BHD's inpainting LL reads no noisy pair: no dropout, so no classifier-free guidance either
+    invalid = {"ll_cond_dropout", "ll_guidance_weight"} if kind == "bhd" else set()
     for name in HierConfig.MODEL_FIELDS:
-        extra = {"classifier": "hl"} if name == "kind" else {}       # BHD guides with the HL classifier only
+        if name in invalid:
+            with pytest.raises(ValueError, match="ll_cond_dropout"):
+                dataclasses.replace(base, **{name: _other_value(base, name)})
+            continue
+        # BHD guides with the HL classifier only, and its LL takes no dropout
+        extra = {"classifier": "hl", "ll_cond_dropout": 0.0} if name == "kind" else {}
         other = dataclasses.replace(base, **{name: _other_value(base, name)}, **extra)
         after = _keys(other)
         changed = [c for c in COMPONENTS if after[c] != before[c]]
@@ -67,7 +74,7 @@ def test_each_model_field_changes_a_key_and_each_sampling_field_none(kind):
             continue
         assert set(changed) == set(meta["key"]), (name, changed, meta["key"])
     for name in HierConfig.SAMPLING_FIELDS:
-        if kind == "bhd" and name == "classifier":
+        if (kind == "bhd" and name == "classifier") or name in invalid:
             continue
         other = dataclasses.replace(base, **{name: _other_value(base, name)})
         assert _keys(other)["hl"] == before["hl"] and _keys(other)["ll"] == before["ll"], name

@@ -125,7 +125,7 @@ class CHDPlanner(H.HierPlanner):
         tt = H.levels(t, tau_x.shape[0], self.device)
         mode = self.cfg.ll_subgoal_input
         if mode == "cond":
-            return d.p_mean_variance(self.ll_net()(tau_x, tt, *self.ll_cond(tau_g)), tau_x, tt)
+            return d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
         if mode == "hl_x0":
             fix = segment_endpoint_condition(g0_hat, self.cfg.h)
             tau_x = fix(tau_x)
@@ -133,10 +133,23 @@ class CHDPlanner(H.HierPlanner):
             post.mean = fix(post.mean)
             return post
         tau_x = segment_endpoint_condition(tau_g_in, self.cfg.h)(tau_x)
-        post = d.p_mean_variance(self.ll_net()(tau_x, tt, *self.ll_cond(tau_g)), tau_x, tt)
+        post = d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
         # the endpoint outputs carry no loss; the classifier reads the mean with the pair in place
         post.mean = segment_endpoint_condition(tau_g, self.cfg.h)(post.mean)
         return post
+
+    def ll_output(self, tau_x: Tensor, tt: Tensor, tau_g: Tensor) -> Tensor:
+        """The noisy-pair LL's output for segments tau_x [N, h, 6] at levels tt [N] given the
+        subgoals tau_g [1, K, 4] whose pairs it reads. With ``ll_guidance_weight`` w != 1,
+        classifier-free guidance on the pair: out_null + w (out_pair - out_null), out_null the
+        output with the pair absent (an LL trained with ``ll_cond_dropout``)."""
+        net = self.ll_net()
+        out = net(tau_x, tt, *self.ll_cond(tau_g))
+        w = self.cfg.ll_guidance_weight
+        if w == 1.0:
+            return out
+        out_null = net(tau_x, tt, self.ll_null_cond(tau_x.shape[0]))
+        return out_null + w * (out - out_null)
 
     def _finish(self, tau_g: Tensor, tau_x: Tensor) -> Tensor:
         """tau^x_0; with ``"cond+inpaint"`` / ``"hl_x0"`` its endpoints are set to the subgoals tau^g_0,

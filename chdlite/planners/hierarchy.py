@@ -42,7 +42,15 @@ def build_ll(cfg: HierConfig) -> TemporalUnet:
     """LL denoiser over one segment [B, h, 6]; with ``cfg.ll_cond_vector`` it also reads a subgoal
     pair [B, 8] as its cond vector (CHD's noisy pair, or BHD's clean one)."""
     return TemporalUnet(cfg.h, TRANSITION_DIM, dim=cfg.ll_dim, dim_mults=cfg.ll_dim_mults,
-                        cond_dim=PAIR_DIM if cfg.ll_cond_vector else 0)
+                        cond_dim=ll_cond_dim(cfg))
+
+
+def ll_cond_dim(cfg: HierConfig) -> int:
+    """Width of the LL's cond vector: 0, the pair (8), or the pair and a flag that says whether
+    it is present (9, an LL trained with ``ll_cond_dropout`` for classifier-free guidance)."""
+    if not cfg.ll_cond_vector:
+        return 0
+    return PAIR_DIM + (1 if cfg.ll_cond_dropout > 0 else 0)
 
 
 def levels(t: int, n: int, device="cpu") -> Tensor:
@@ -289,8 +297,18 @@ class HierPlanner:
 
     def ll_cond(self, tau_g: Tensor) -> tuple:
         """The LL's extra inputs for subgoals tau_g [1, K, 4]: ``(pairs [N, 8],)`` where the LL
-        reads a cond vector (``cfg.ll_cond_vector``), else ``()``."""
-        return (subgoal_pairs(tau_g),) if self.cfg.ll_cond_vector else ()
+        reads a cond vector (``cfg.ll_cond_vector``; with the presence flag, [N, 9], for an LL
+        trained with ``ll_cond_dropout``), else ``()``."""
+        if not self.cfg.ll_cond_vector:
+            return ()
+        pairs = subgoal_pairs(tau_g)
+        if self.cfg.ll_cond_dropout > 0:
+            pairs = torch.cat([pairs, torch.ones_like(pairs[:, :1])], dim=-1)
+        return (pairs,)
+
+    def ll_null_cond(self, n: int) -> Tensor:
+        """The cond vector of an absent pair for n segments, [n, 9] zeros (flag 0), as in training."""
+        return torch.zeros(n, ll_cond_dim(self.cfg), device=self.device)
 
     def conditions(self, s0: Tensor, sg: Tensor):
         """(HL condition on tau^g, plan-endpoint condition on the segments) for the normalised
@@ -308,7 +326,8 @@ class HierPlanner:
         frames, lists of those shapes, when given)."""
         dom, N = self.domain, self.cfg.n_segments
         states, actions = dom.decode(join_segments(tau_x, N)[0])
-        info = dict(info, subgoal_index=data_lib.subgoal_indices(self.cfg.n_subgoals, self.cfg.h))
+        info = dict(info, subgoal_index=data_lib.subgoal_indices(self.cfg.n_subgoals, self.cfg.h),
+                    segments=dom.normalizer.unnormalize(tau_x.cpu().numpy()))      # [N, h, 6], unjoined
         if frames_g is not None:
             info["subgoal_frames"] = dom.decode_states(torch.cat(frames_g))
             joined = torch.cat([join_segments(f, N) for f in frames_x])

@@ -18,6 +18,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Optional, Tuple
 
+from chdlite.data import SEGMENT_REWARDS
 from chdlite.envs.maps import ENV_IDS
 
 BUDGETS = ("default", "full")
@@ -220,6 +221,10 @@ class HierConfig:
     ``batch_size`` (HL windows per step), ``ll_batch_size`` (segments per LL step),
     ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
+    ``segment_reward`` (what a segment's reward counts: ``"goal"``, its steps before the plan's
+    goal is reached, ``data.segment_rewards``; ``"subgoal"``, its steps before its own subgoal is
+    reached, App. D.4's definition, ``data.subgoal_segment_rewards``; the "goal" reward needs the
+    goal among the classifier's inputs, ``cls_goal_input``, the "subgoal" one does not),
     ``model_format``.
     """
 
@@ -254,6 +259,7 @@ class HierConfig:
     ema_decay: float = _model(0.995)
     seed: int = _model(0)
     reward_threshold: float = _model(0.5, key=(CLS,))
+    segment_reward: str = _model("goal", key=(CLS,))   # "goal" (steps before the goal) | "subgoal" (App. D.4)
     model_format: int = _model(MODEL_FORMAT)
     # -- sampling only (never part of a cache key) --
     classifier: str = _sampling("segment")     # "none" | "hl" | "segment" | "trajectory"
@@ -288,6 +294,8 @@ class HierConfig:
             raise ValueError(f"ll_subgoal_input must be one of {LL_SUBGOAL_INPUTS}, got {self.ll_subgoal_input!r}")
         if self.n_subgoals < 2 or self.h < 2:
             raise ValueError(f"need n_subgoals >= 2 and h >= 2, got {self.n_subgoals} and {self.h}")
+        if self.segment_reward not in SEGMENT_REWARDS:
+            raise ValueError(f"segment_reward must be one of {SEGMENT_REWARDS}, got {self.segment_reward!r}")
         if not 0.0 <= self.ll_cond_dropout < 1.0:
             raise ValueError(f"ll_cond_dropout must be in [0, 1), got {self.ll_cond_dropout}")
         if self.ll_cond_dropout > 0 and self.ll_input == "inpaint":

@@ -503,8 +503,14 @@ def steps_to_goal(window, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
     return k[0] if single else k
 
 
-def segment_rewards(window, n_subgoals: int, h: int, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
-    """Per-segment reward: the negative number of steps spent before reaching the goal.
+SEGMENT_REWARDS = ("goal", "subgoal")
+
+
+def segment_rewards(window, n_subgoals: int, h: int, threshold: float = REWARD_THRESHOLD,
+                    target: str = "goal") -> np.ndarray:
+    """Per-segment reward: the negative number of steps spent before reaching the goal
+    (``target="goal"``, below), or before reaching the segment's own subgoal
+    (``target="subgoal"``, :func:`subgoal_segment_rewards`).
 
     Definition (exact). The goal is the window's final (x, y). Let k* be the first index
     k in 0..L-1 with ||xy_k - xy_{L-1}|| <= ``threshold`` (:func:`steps_to_goal`). The step
@@ -521,12 +527,43 @@ def segment_rewards(window, n_subgoals: int, h: int, threshold: float = REWARD_T
     segments overlapping by one state. window: [B, L, >=2] or [L, >=2] raw env units with
     L = (K-1)(h-1)+1. Returns float32 [B, K-1] (or [K-1] for one window), values in [-(h-1), 0].
     """
+    if target not in SEGMENT_REWARDS:
+        raise ValueError(f"segment reward target must be one of {SEGMENT_REWARDS}, got {target!r}")
+    if target == "subgoal":
+        return subgoal_segment_rewards(window, n_subgoals, h, threshold)
+    w = _hierarchical_windows_array(window, n_subgoals, h)
+    k = np.atleast_1d(steps_to_goal(w, threshold))                 # [B]
+    first = subgoal_indices(n_subgoals, h)[:-1]                    # [N] first step of each segment
+    r = -np.clip(k[:, None] - first[None, :], 0, h - 1).astype(np.float32)
+    return r[0] if w.ndim == 2 else r
+
+
+def _hierarchical_windows_array(window, n_subgoals: int, h: int) -> np.ndarray:
     L = hierarchical_length(n_subgoals, h)
     w = _to_numpy(window)
     if w.ndim not in (2, 3) or w.shape[-2] != L:
         raise ValueError(f"segment_rewards expects windows [B, {L}, D] or [{L}, D] for K={n_subgoals}, "
                          f"h={h}, got {list(w.shape)}")
-    k = np.atleast_1d(steps_to_goal(w, threshold))                 # [B]
+    return w
+
+
+def subgoal_segment_rewards(window, n_subgoals: int, h: int, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
+    """Per-segment reward of App. D.4, "calculated by the spent time steps to achieve the
+    subgoal": R_i = -k*_i, where k*_i is the first index k in 0..h-1 of segment i whose (x, y)
+    lies within ``threshold`` of the segment's own subgoal, its last state g_{i+1}.
+
+    Every segment gets a signal (dense), and R_i depends on segment i and its pair only, which is
+    what Eq. 13's classifier p_phi(O_i | g_{t,i}, tau^x_{t,i}) can read. It can be gamed: subgoals
+    bunched near the start make every segment "fast" and the plan slow, which the total reward
+    of :func:`segment_rewards` (``target="goal"``) does not allow. window: [B, L, >=2] or [L, >=2]
+    raw env units, L = (K-1)(h-1)+1. Returns float32 [B, K-1] (or [K-1]), values in [-(h-1), 0]."""
+    w = _hierarchical_windows_array(window, n_subgoals, h)
+    if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0):
+        raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}")
+    single = w.ndim == 2
+    w = w[None] if single else w
     first = subgoal_indices(n_subgoals, h)[:-1]                    # [N] first step of each segment
-    r = -np.clip(k[:, None] - first[None, :], 0, h - 1).astype(np.float32)
-    return r[0] if w.ndim == 2 else r
+    seg = w[:, first[:, None] + np.arange(h)[None, :], :2]         # [B, N, h, 2]
+    d = np.linalg.norm(seg - seg[:, :, -1:], axis=-1)              # to the segment's own end g_{i+1}
+    r = -np.argmax(d <= threshold, axis=-1).astype(np.float32)     # first True (the last is True)
+    return r[0] if single else r

@@ -119,9 +119,10 @@ class HierData:
         return self.windows(s)[:, self.sub_index, :STATE_DIM]
 
     def rewards(self, s: np.ndarray) -> np.ndarray:
-        """Segment rewards [B, N] (``data.segment_rewards``) of the raw windows at starts s."""
+        """Segment rewards [B, N] of the raw windows at starts s (``data.segment_rewards`` with the
+        config's ``segment_reward`` target)."""
         w = self.raw[s[:, None] + np.arange(self.L)[None], :2]
-        return data_lib.segment_rewards(w, self.K, self.h, self.cfg.reward_threshold)
+        return data_lib.segment_rewards(w, self.K, self.h, self.cfg.reward_threshold, self.cfg.segment_reward)
 
     def segments(self, s: np.ndarray, i: Tensor) -> Tensor:
         """Segment i [B] of the windows at s [B]: normalised [B, h, 6]."""

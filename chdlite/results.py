@@ -469,8 +469,10 @@ BASE_METHODS = ("diffuser", "bhd", "chd")
 def config_drift(results, budget: Optional[str] = None) -> List[Tuple[str, str, str, object, object]]:
     """Where a results file's models differ from what today's registered configs would train:
     ``[(maze, method, field, recorded, current)]`` for the base rows (Diffuser, BHD, CHD; the
-    ablation rows reuse CHD's networks), sampling-only fields of the hierarchical configs left out.
-    Empty when the file matches the code's defaults at ``budget`` (default: the file's own)."""
+    ablation rows reuse CHD's networks), sampling-only fields of the hierarchical configs left out,
+    and a field the file does not record left out where today's value is that field's default
+    (new fields keep the old behaviour by default). Empty when the file matches the code's
+    defaults at ``budget`` (default: the file's own)."""
     from chdlite import configs
 
     if isinstance(results, (str, os.PathLike)):
@@ -481,11 +483,18 @@ def config_drift(results, budget: Optional[str] = None) -> List[Tuple[str, str, 
     for r in results["runs"]:
         if r["method"] not in BASE_METHODS or not isinstance(r.get("config"), dict):
             continue
-        current = jsonable(configs.get(f"{r['method']}-{r['maze']}", budget=budget))
+        cfg = configs.get(f"{r['method']}-{r['maze']}", budget=budget)
+        current = jsonable(cfg)
+        # a field added after the file was written takes, by the library's convention, a default
+        # that keeps the behaviour from before it: it drifts only where today's value differs
+        defaults = {f.name: jsonable(f.default) for f in dataclasses.fields(cfg)
+                    if f.default is not dataclasses.MISSING}
         for key in sorted(set(current) | set(r["config"])):
             if key in skip:
                 continue
             a, b = r["config"].get(key), current.get(key)
+            if key not in r["config"] and key in defaults and b == defaults[key]:
+                continue
             if a != b:
                 out.append((r["maze"], r["method"], key, a, b))
     return out

@@ -478,3 +478,36 @@ def test_classifier_free_guidance_on_the_pair(cache):
         chdlite.configs.get("chd-umaze", ll_subgoal_input="cond", ll_guidance_weight=2.0)
     with pytest.raises(ValueError, match="inpainting LL"):
         chdlite.configs.get("chd-umaze", ll_cond_dropout=0.2)          # the default "hl_x0" LL reads no noisy pair
+
+
+def test_subgoal_segment_reward_counts_steps_to_the_own_subgoal(cache):
+    K, h = 4, 5
+    w = _line_window(K, h)                      # moves 1 per step: a segment reaches its end at its last state
+    np.testing.assert_array_equal(data_lib.segment_rewards(w, K, h, target="subgoal"), [-4, -4, -4])
+    # segment 1 (steps 4..8) sits on its own subgoal (x = 8) from step 5 on; segment 0 is unchanged
+    w2 = w.copy()
+    w2[5:9, 0] = 8.0
+    np.testing.assert_array_equal(data_lib.segment_rewards(w2, K, h, target="subgoal"), [-4, -1, -4])
+    # the goal-counting reward pays for every step before the goal; this one only for the own segment's
+    w3 = w.copy()
+    w3[:, 0] = 0.0                              # never moves: each segment is at its subgoal already
+    np.testing.assert_array_equal(data_lib.segment_rewards(w3, K, h, target="subgoal"), [0, 0, 0])
+    np.testing.assert_array_equal(data_lib.segment_rewards(w3, K, h, target="goal"), [0, 0, 0])
+    w4 = w.copy()
+    w4[:9, 0] = 0.0                             # stands still for two segments, then walks to the goal
+    np.testing.assert_array_equal(data_lib.segment_rewards(w4, K, h, target="subgoal"), [0, 0, -4])
+    np.testing.assert_array_equal(data_lib.segment_rewards(w4, K, h, target="goal"), [-4, -4, -4])
+    r = data_lib.segment_rewards(np.stack([w, w2]), K, h, target="subgoal")
+    assert r.shape == (2, 3) and r.dtype == np.float32
+    with pytest.raises(ValueError, match="target"):
+        data_lib.segment_rewards(w, K, h, target="horizon")
+    # the config's choice reaches the classifier's data and key
+    cfg = chdlite.configs.get("chd-umaze", **TINY)
+    sub = dataclasses.replace(cfg, segment_reward="subgoal")
+    assert cfg.key("classifier", "segment") != sub.key("classifier", "segment") and cfg.key("ll") == sub.key("ll")
+    hd = hierarchical_data.HierData(sub)
+    s = hd.starts[:8]
+    raw = hd.raw[s[:, None] + np.arange(hd.L)[None], :2]
+    np.testing.assert_array_equal(hd.rewards(s), data_lib.subgoal_segment_rewards(raw, hd.K, hd.h))
+    with pytest.raises(ValueError, match="segment_reward"):
+        chdlite.configs.get("chd-umaze", segment_reward="steps")

@@ -24,7 +24,7 @@ def _other_value(cfg, name):
                "ll_subgoal_input": "cond" if v != "cond" else "cond+inpaint",
                "classifier": "none" if v != "none" else "hl", "schedule_mode": "sync" if v == "async" else "async",
                "parallel": "serial" if v == "threads" else "threads", "t_max": None if v is not None else 3,
-               "intra_op_threads": 1 if v is None else None}
+               "intra_op_threads": 1 if v is None else None, "segment_reward": "subgoal" if v == "goal" else "goal"}
     if name == "data":
         return dataclasses.replace(v, seed=v.seed + 1)
     if name in special:

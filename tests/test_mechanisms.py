@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from chdlite import mechanisms
 
@@ -14,18 +13,11 @@ TINY = dict(train_steps=6, cls_train_steps=6, n_diffusion_steps=4, n_subgoals=3,
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    mp = pytest.MonkeyPatch()
-    mp.setenv("CHDLITE_CACHE", str(tmp_path_factory.mktemp("cache")))
-    mp.setenv("CHDLITE_TRAIN_THREADS", "1")
-    torch.set_num_threads(1)
+def tiny_run(isolated_cache, tmp_path_factory):
     out = tmp_path_factory.mktemp("res") / "mech.json"
     rows = ["BHD (HL classifier)", "cond + classifier-free guidance"]
-    try:
-        yield mechanisms.run(["umaze"], episodes=3, val_episodes=2, rows=rows, overrides=TINY, out=out,
-                             progress=False), out
-    finally:
-        mp.undo()
+    return mechanisms.run(["umaze"], episodes=3, val_episodes=2, rows=rows, overrides=TINY, out=out,
+                          progress=False), out
 
 
 def test_rows_are_paired_and_settings_chosen_on_validation(tiny_run):

@@ -97,15 +97,8 @@ def current_hashes() -> dict:
 
 
 @pytest.fixture(scope="module")
-def hashes(tmp_path_factory):
-    mp = pytest.MonkeyPatch()
-    mp.setenv("CHDLITE_CACHE", str(tmp_path_factory.mktemp("cache")))
-    mp.setenv("CHDLITE_TRAIN_THREADS", "1")
-    torch.set_num_threads(1)
-    try:
-        yield current_hashes()
-    finally:
-        mp.undo()
+def hashes(isolated_cache):
+    return current_hashes()
 
 
 @pytest.mark.parametrize("name", sorted(PINS))

@@ -308,3 +308,9 @@ def test_config_drift_names_the_fields_that_changed():
     hier["lambda_g"] = 0.0                      # a sampling option is not a different model
     res = {"budget": "default", "runs": [{"maze": "umaze", "method": "chd", "config": hier}]}
     assert R.config_drift(res) == []
+    # a field the file predates counts only where today's value is not that field's default
+    old = {k: v for k, v in R.jsonable(configs.get("chd-umaze", budget="default")).items() if k != "segment_reward"}
+    res = {"budget": "default", "runs": [{"maze": "umaze", "method": "chd", "config": old}]}
+    assert R.config_drift(res) == []
+    old.pop("ll_subgoal_input")                 # registered as "hl_x0", not the field's default "cond"
+    assert R.config_drift(res) == [("umaze", "chd", "ll_subgoal_input", None, "hl_x0")]

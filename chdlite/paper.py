@@ -1,8 +1,8 @@
 """The paper's reported numbers, in one place, for the chapters to show beside ours.
 
-Transcribed from ``shared/paper/chd_paper.tex`` (CoRL 2025). Each value is (mean, +-) as
-printed; the paper does not say whether its +- is a standard deviation or a standard error
-(the project's notes lean to standard error). Nothing here is used in any computation.
+Transcribed from the paper (CoRL 2025). Each value is (mean, +-) as printed; App. E.1 says the
+maze results are the "mean and standard deviation" over 150 seeds, so +- is a standard
+deviation. Nothing here is used in any computation.
 """
 from __future__ import annotations
 

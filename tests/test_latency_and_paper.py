@@ -19,7 +19,8 @@ def test_measure_counts_the_rounds_of_each_schedule():
     assert all(s > 0 for s in res["seconds"].values())
     # the ideal-overlap floor lies between (T+1)/2T (equal costs) and (T+1)/T (one level free)
     assert (T + 1) / (2 * T) - 1e-9 <= res["floor"] <= (T + 1) / T
-    assert set(res["floors"]) == {"unguided", "guided"} and all(0 < v < 2 for v in res["floors"].values())
+    # the floors are ratios of measured costs: only their form is checked, never a timing
+    assert set(res["floors"]) == {"unguided", "guided"} and all(v > 0 for v in res["floors"].values())
     calls = {key: c for _, key, _, _, c in res["rows"]}
     assert calls["chd0"] == 0 and calls["bhd0"] == 0
 

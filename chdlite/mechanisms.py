@@ -48,6 +48,7 @@ class Row:
 
 
 _EVERY_LEVEL = {"classifier": "segment", "t_max": None}
+CFG_WEIGHTS = (1.0, 2.0, 4.0, 8.0, 16.0)    # classifier-free guidance weights w tried on validation
 ROWS = (
     Row("BHD (HL classifier)", "bhd", False, {}, {}, ({"lambda_g": 0.1}, {"lambda_g": 1.0})),
     Row("hl_x0, no classifier", "chd", False, {"ll_subgoal_input": "hl_x0"}, {"classifier": "none"}, ({},)),
@@ -61,10 +62,10 @@ ROWS = (
         _EVERY_LEVEL,
         ({"lambda_x": 1.0, "lambda_g": 1.0}, {"lambda_x": 10.0, "lambda_g": 0.0}, {"lambda_x": 10.0, "lambda_g": 1.0})),
     Row("cond + classifier-free guidance", "chd", True, {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2},
-        {"classifier": "none"}, tuple({"ll_guidance_weight": w} for w in (1.0, 2.0, 4.0))),
+        {"classifier": "none"}, tuple({"ll_guidance_weight": w} for w in CFG_WEIGHTS)),
     Row("cond+inpaint + classifier-free guidance", "chd", True,
         {"ll_subgoal_input": "cond+inpaint", "ll_cond_dropout": 0.2}, {"classifier": "none"},
-        tuple({"ll_guidance_weight": w} for w in (1.0, 2.0, 4.0))),
+        tuple({"ll_guidance_weight": w} for w in CFG_WEIGHTS)),
 )
 
 

@@ -26,7 +26,7 @@ def test_rows_are_paired_and_settings_chosen_on_validation(tiny_run):
                                                                     "cond + classifier-free guidance"]
     bhd, cfg = res["rows"]
     np.testing.assert_array_equal(bhd["start_cells"], cfg["start_cells"])
-    assert len(cfg["validation"]) == 3 and cfg["chosen"] in [v["setting"] for v in cfg["validation"]]
+    assert len(cfg["validation"]) == len(mechanisms.CFG_WEIGHTS) and cfg["chosen"] in [v["setting"] for v in cfg["validation"]]
     best = max(v["d4rl_mean"] for v in cfg["validation"])
     assert [v["d4rl_mean"] for v in cfg["validation"] if v["setting"] == cfg["chosen"]][0] == best
     assert cfg["config"].ll_cond_dropout == 0.2 and cfg["config"].ll_guidance_weight == cfg["chosen"]["ll_guidance_weight"]

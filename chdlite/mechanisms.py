@@ -48,7 +48,7 @@ class Row:
 
 
 _EVERY_LEVEL = {"classifier": "segment", "t_max": None}
-CFG_WEIGHTS = (1.0, 2.0, 4.0, 8.0, 16.0)    # classifier-free guidance weights w tried on validation
+CFG_WEIGHTS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # classifier-free guidance weights w tried on validation
 ROWS = (
     Row("BHD (HL classifier)", "bhd", False, {}, {}, ({"lambda_g": 0.1}, {"lambda_g": 1.0})),
     Row("hl_x0, no classifier", "chd", False, {"ll_subgoal_input": "hl_x0"}, {"classifier": "none"}, ({},)),

@@ -19,7 +19,6 @@ from typing import Optional
 import numpy as np
 import torch
 
-from chdlite.classifiers import hl_log_p
 from chdlite.configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import STATE_DIM
@@ -43,14 +42,8 @@ class BHDPlanner(H.HierPlanner):
     kind = "bhd"
 
     def hl_guide(self, cond_g) -> Optional[ValueGuide]:
-        """BHD's HL classifier guidance (Appendix B): J(mu) = grad log p(O | tau^g)|_{tau^g = mu},
-        scaled by lambda_g Sigma_t, in the guidance window; log p(O) = the predicted total reward
-        in steps."""
-        c = self.cfg
-        if c.classifier == "none" or c.lambda_g == 0:
-            return None
-        return ValueGuide(hl_log_p(self.classifiers["hl"], c, cond_g), scale=c.lambda_g,
-                          n_guide_steps=c.n_guide_steps, t_stopgrad=c.t_stopgrad, t_max=c.t_max, condition=cond_g)
+        """BHD's HL classifier guidance (Appendix B): :meth:`HierPlanner.hl_value_guide`."""
+        return self.hl_value_guide(cond_g)
 
     @torch.no_grad()
     def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False,

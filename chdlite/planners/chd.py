@@ -49,7 +49,7 @@ from typing import Optional, Tuple
 
 import torch
 
-from chdlite.classifiers import coupled_log_p, log_p_gradients, reward_scale
+from chdlite.classifiers import coupled_log_p, log_p_gradients
 from chdlite.concurrency import Concurrent
 from chdlite.configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion, Posterior
@@ -92,6 +92,11 @@ class CHDPlanner(H.HierPlanner):
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
         self._concurrent: Optional[Concurrent] = None
+
+    def to(self, device) -> "CHDPlanner":
+        super().to(device)
+        self._concurrent = None           # its worker (and CUDA streams) belong to the old device
+        return self
 
     def context(self, s0: Tensor, sg: Tensor) -> PlanContext:
         """The per-plan context of the normalised start s0 [1, 4] and goal sg [1, 4]."""
@@ -222,18 +227,7 @@ class CHDPlanner(H.HierPlanner):
 
     def _hl_guide(self, ctx: PlanContext) -> Optional[ValueGuide]:
         """The ``"hl"`` ablation: BHD's HL-only classifier on the HL mean (no LL guidance)."""
-        c = self.cfg
-        if c.classifier != "hl" or c.lambda_g == 0:
-            return None
-        net, cond, calls = self.classifiers["hl"], ctx.cond_g, ctx.hl_classifier_calls
-        unit = 1.0 / reward_scale(c)
-
-        def value(x, t):
-            calls.append(1)          # list.append is atomic: this runs in the HL worker thread
-            return unit * net(cond(x), t)
-
-        return ValueGuide(value, scale=c.lambda_g, n_guide_steps=c.n_guide_steps,
-                          t_stopgrad=c.t_stopgrad, t_max=c.t_max, condition=cond)
+        return self.hl_value_guide(ctx.cond_g, calls=ctx.hl_classifier_calls)
 
     # -- sampling -------------------------------------------------------------------------------
     @torch.no_grad()

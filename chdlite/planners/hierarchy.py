@@ -18,11 +18,12 @@ import torch
 from torch import nn
 
 from chdlite import data as data_lib
-from chdlite.classifiers import build_classifier, train_classifier
+from chdlite.classifiers import build_classifier, hl_log_p, train_classifier
 from chdlite.concurrency import trace_network
 from chdlite.configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import MazeDomain, PAIR_DIM, STATE_DIM, TRANSITION_DIM
+from chdlite.guidance import ValueGuide
 from chdlite.hierarchical_data import (HierData, inpainting_ll_batch, join_segments, noisy_pair_ll_batch,
                                        plan_endpoint_condition, subgoal_condition, subgoal_pairs)
 from chdlite.nets import TemporalUnet
@@ -334,6 +335,26 @@ class HierPlanner:
             info["frames"] = dom.normalizer.unnormalize(joined.cpu().numpy())
             info["segment_frames"] = dom.normalizer.unnormalize(torch.stack(frames_x).cpu().numpy())
         return Plan(states=states, actions=actions, subgoals=dom.decode_states(tau_g[0]), info=info)
+
+    def hl_value_guide(self, cond_g, calls: Optional[list] = None) -> Optional[ValueGuide]:
+        """BHD's HL classifier guidance (Appendix B), also CHD's ``classifier="hl"`` ablation:
+        J(mu) = grad log p(O | tau^g)|_{tau^g = mu} (``classifiers.hl_log_p``), scaled by
+        lambda_g Sigma_t, in the guidance window; None without the HL classifier or with
+        lambda_g = 0. ``calls``, if given, gets one entry per classifier evaluation (list.append
+        is atomic, so it may run in CHD's HL worker thread)."""
+        c = self.cfg
+        if c.classifier != "hl" or c.lambda_g == 0:
+            return None
+        value = hl_log_p(self.classifiers["hl"], c, cond_g)
+        if calls is not None:
+            counted = value
+
+            def value(x, t):
+                calls.append(1)
+                return counted(x, t)
+
+        return ValueGuide(value, scale=c.lambda_g, n_guide_steps=c.n_guide_steps, t_stopgrad=c.t_stopgrad,
+                          t_max=c.t_max, condition=cond_g)
 
     def to(self, device) -> "HierPlanner":
         self.device = torch.device(device)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Callable, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -114,7 +115,9 @@ def noisy_classifier_inputs(cfg, d: GaussianDiffusion, hd: HierData, B: int, g: 
     """
     s = hd.draw_starts(B, g)
     t = torch.randint(0, d.T + 1, (B,), generator=g) if level is None else torch.full((B,), int(level))
-    R = torch.as_tensor(hd.rewards(s) * reward_scale(cfg))                    # [B, N]
+    # BHD's HL value is the window's return, steps before the goal (App. B), whatever the
+    # segment classifier's reward
+    R = torch.as_tensor(hd.rewards(s, "goal" if mode == "hl" else None) * reward_scale(cfg))   # [B, N]
     w = hd.windows(s)
     g0 = w[:, hd.sub_index, :STATE_DIM]
     cond_g = subgoal_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals)
@@ -135,9 +138,35 @@ def noisy_classifier_inputs(cfg, d: GaussianDiffusion, hd: HierData, B: int, g: 
     x0 = hd.segments(s, i)
     cond = segment_classifier_cond(g_t, cfg.cls_goal_input)
     pairs = cond.reshape(B, cfg.n_segments, cond.shape[-1])[torch.arange(B), i]
+    target = R[torch.arange(B), i]
     x_t = d.q_sample(x0, t, generator=g)
     x_t = _clean_plan_endpoints(x_t, x0, i, cfg.n_segments)
-    return x_t, t, pairs, R[torch.arange(B), i]
+    if cfg.cls_mismatch > 0:
+        pairs, target = _mismatch_pairs(cfg, hd, s, i, cond, pairs, target, g)
+    return x_t, t, pairs, target
+
+
+def _mismatch_pairs(cfg, hd: HierData, s, i: Tensor, cond: Tensor, pairs: Tensor, target: Tensor,
+                    g: torch.Generator):
+    """``cls_mismatch`` (this book's mechanism, not the paper's): with that probability an
+    element's segment is shown the noisy pair of another window's random segment (same level t),
+    and its target is App. D.4's reward against that pair's subgoal, which the segment usually
+    misses (:func:`data.reward_to_subgoal`). A classifier that has seen such pairs scores how
+    well a segment reaches the subgoal it is given, so its gradient can pull the LL's segment and
+    the HL's subgoal towards each other; trained on matched pairs only, every segment reaches
+    its subgoal and the pair carries no such signal."""
+    B, N = len(s), cfg.n_segments
+    swap = torch.rand(B, generator=g) < cfg.cls_mismatch
+    other = torch.randint(0, B, (B,), generator=g)
+    j = torch.randint(0, N, (B,), generator=g)
+    shown = cond.reshape(B, N, cond.shape[-1])[other, j, :PAIR_DIM]
+    # the shown subgoal in env units: window `other`'s clean subgoal j + 1
+    sub_raw = hd.raw[np.asarray(s)[other.numpy()] + (j.numpy() + 1) * (cfg.h - 1), :2]
+    r = data_lib.reward_to_subgoal(hd.raw_segments(s, i), sub_raw, cfg.reward_threshold, hd.pace)
+    mis_target = torch.as_tensor(r * reward_scale(cfg))
+    pairs = pairs.clone()
+    pairs[swap, :PAIR_DIM] = shown[swap]
+    return pairs, torch.where(swap, mis_target, target.float())
 
 
 def _clean_plan_endpoints(x_t: Tensor, x0: Tensor, i: Tensor, N: int) -> Tensor:

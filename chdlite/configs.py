@@ -221,10 +221,17 @@ class HierConfig:
     ``batch_size`` (HL windows per step), ``ll_batch_size`` (segments per LL step),
     ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
-    ``segment_reward`` (what a segment's reward counts: ``"goal"``, its steps before the plan's
-    goal is reached, ``data.segment_rewards``; ``"subgoal"``, its steps before its own subgoal is
-    reached, App. D.4's definition, ``data.subgoal_segment_rewards``; the "goal" reward needs the
-    goal among the classifier's inputs, ``cls_goal_input``, the "subgoal" one does not),
+    ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts:
+    ``"subgoal"``, the default, its steps before its own subgoal is reached, App. D.4's
+    definition, ``data.subgoal_segment_rewards``; ``"goal"``, its steps before the plan's goal is
+    reached, ``data.segment_rewards``. The two choices are linked: the "subgoal" reward is a
+    function of the segment and its pair, all that Eq. 13's p_phi(O_i | g_{t,i}, tau^x_{t,i})
+    reads, so ``cls_goal_input`` is off by default; the "goal" reward depends on where the goal
+    is, so it needs ``cls_goal_input=True``. BHD's HL classifier always regresses the window's
+    return, steps before the goal, App. B),
+    ``cls_mismatch`` (with the "subgoal" reward: the probability that a segment classifier
+    training example shows another window's pair, scored by ``data.reward_to_subgoal``; this
+    book's mechanism, not the paper's),
     ``model_format``.
     """
 
@@ -244,7 +251,7 @@ class HierConfig:
     ll_subgoal_input: str = _model("cond", key=(LL,), derived=True)   # "cond" | "cond+inpaint" | "hl_x0"
     ll_endpoint_cond: bool = _model(True, key=(LL,), derived=True)
     ll_cond_dropout: float = _model(0.0, key=(LL,))   # noisy-pair LL: P(pair dropped) in training (CFG)
-    cls_goal_input: bool = _model(True, key=(CLS,), derived=True)
+    cls_goal_input: bool = _model(False, key=(CLS,), derived=True)
     cls_dim: int = _model(16, key=(CLS,), as_="dim")
     cls_dim_mults: Tuple[int, ...] = _model((1, 2, 4), key=(CLS,), as_="dim_mults")
     cls_hidden: int = _model(256, key=(CLS,), as_="hidden")
@@ -259,7 +266,8 @@ class HierConfig:
     ema_decay: float = _model(0.995)
     seed: int = _model(0)
     reward_threshold: float = _model(0.5, key=(CLS,))
-    segment_reward: str = _model("goal", key=(CLS,))   # "goal" (steps before the goal) | "subgoal" (App. D.4)
+    segment_reward: str = _model("subgoal", key=(CLS,), derived=True)   # "subgoal" (App. D.4) | "goal"
+    cls_mismatch: float = _model(0.0, key=(CLS,), derived=True)   # segment classifier: P(another window's pair)
     model_format: int = _model(MODEL_FORMAT)
     # -- sampling only (never part of a cache key) --
     classifier: str = _sampling("segment")     # "none" | "hl" | "segment" | "trajectory"
@@ -296,6 +304,11 @@ class HierConfig:
             raise ValueError(f"need n_subgoals >= 2 and h >= 2, got {self.n_subgoals} and {self.h}")
         if self.segment_reward not in SEGMENT_REWARDS:
             raise ValueError(f"segment_reward must be one of {SEGMENT_REWARDS}, got {self.segment_reward!r}")
+        if not 0.0 <= self.cls_mismatch < 1.0:
+            raise ValueError(f"cls_mismatch must be in [0, 1), got {self.cls_mismatch}")
+        if self.cls_mismatch > 0 and self.segment_reward != "subgoal":
+            raise ValueError("cls_mismatch scores a segment against the subgoal it is shown, App. D.4's reward: "
+                             f"it needs segment_reward='subgoal', got {self.segment_reward!r}")
         if not 0.0 <= self.ll_cond_dropout < 1.0:
             raise ValueError(f"ll_cond_dropout must be in [0, 1), got {self.ll_cond_dropout}")
         if self.ll_cond_dropout > 0 and self.ll_input == "inpaint":
@@ -340,7 +353,13 @@ class HierConfig:
         if component == LL:
             return {"ll_input": self.ll_input, "cond_vector": self.ll_cond_vector}
         if component == CLS:
-            return {"mode": mode, "goal_input": bool(self.cls_goal_input) and mode == "segment"}
+            # the HL classifier always regresses the window's return (steps before the goal)
+            out = {"mode": mode, "goal_input": bool(self.cls_goal_input) and mode == "segment"}
+            if mode != "hl":
+                out["segment_reward"] = self.segment_reward
+            if mode == "segment" and self.cls_mismatch > 0:
+                out["mismatch"] = self.cls_mismatch
+            return out
         return {}
 
     def key(self, component: str, mode: Optional[str] = None) -> Optional[dict]:

@@ -506,6 +506,30 @@ def steps_to_goal(window, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
 SEGMENT_REWARDS = ("goal", "subgoal")
 
 
+def reward_to_subgoal(segment_xy, subgoal_xy, threshold: float = REWARD_THRESHOLD, pace: float = 1.0) -> np.ndarray:
+    """App. D.4's segment reward measured against a *given* subgoal, which the segment may miss:
+    R = -k*, the first index k in 0..h-1 whose (x, y) lies within ``threshold`` of the subgoal;
+    a segment that never comes that close has spent all h - 1 steps and is still
+    d = ||xy_{h-1} - subgoal|| away, so it is charged the steps it would need at the data's
+    ``pace`` (mean distance per step): R = -(h - 1) - d / pace, below every segment that arrives.
+    (The extension to missed subgoals is this book's, for classifiers trained on mismatched
+    pairs; where the subgoal is the segment's own last state it equals
+    :func:`subgoal_segment_rewards`.) segment_xy [B, h, 2], subgoal_xy [B, 2], raw env units.
+    Returns float32 [B]."""
+    seg, sub = _to_numpy(segment_xy)[..., :2], _to_numpy(subgoal_xy)[..., :2]
+    if seg.ndim != 3 or sub.shape != (seg.shape[0], 2):
+        raise ValueError(f"reward_to_subgoal expects segments [B, h, >=2] and subgoals [B, >=2], "
+                         f"got {list(np.shape(segment_xy))} and {list(np.shape(subgoal_xy))}")
+    if not (math.isfinite(pace) and pace > 0):
+        raise ValueError(f"pace must be a finite number > 0, got {pace!r}")
+    d = np.linalg.norm(seg - sub[:, None], axis=-1)                 # [B, h]
+    hit = d <= threshold
+    k = np.argmax(hit, axis=1).astype(np.float32)
+    missed = ~hit.any(axis=1)
+    k[missed] = (seg.shape[1] - 1) + d[missed, -1] / pace
+    return -k
+
+
 def segment_rewards(window, n_subgoals: int, h: int, threshold: float = REWARD_THRESHOLD,
                     target: str = "goal") -> np.ndarray:
     """Per-segment reward: the negative number of steps spent before reaching the goal

@@ -15,6 +15,8 @@ config) and one batch builder per trained component.
 """
 from __future__ import annotations
 
+import functools
+
 from typing import Optional, Tuple
 
 import numpy as np
@@ -118,11 +120,22 @@ class HierData:
         """The clean subgoals tau^g_0 [B, K, 4] of the windows at starts s [B]."""
         return self.windows(s)[:, self.sub_index, :STATE_DIM]
 
-    def rewards(self, s: np.ndarray) -> np.ndarray:
-        """Segment rewards [B, N] of the raw windows at starts s (``data.segment_rewards`` with the
-        config's ``segment_reward`` target)."""
+    def rewards(self, s: np.ndarray, target: Optional[str] = None) -> np.ndarray:
+        """Segment rewards [B, N] of the raw windows at starts s (``data.segment_rewards`` with
+        ``target``, default the config's ``segment_reward``)."""
         w = self.raw[s[:, None] + np.arange(self.L)[None], :2]
-        return data_lib.segment_rewards(w, self.K, self.h, self.cfg.reward_threshold, self.cfg.segment_reward)
+        return data_lib.segment_rewards(w, self.K, self.h, self.cfg.reward_threshold,
+                                        self.cfg.segment_reward if target is None else target)
+
+    @functools.cached_property
+    def pace(self) -> float:
+        """The demonstrations' mean distance per step (env units), for :func:`data.reward_to_subgoal`."""
+        return float(np.linalg.norm(np.diff(self.raw[:, :2], axis=0), axis=-1).mean())
+
+    def raw_segments(self, s: np.ndarray, i: Tensor) -> np.ndarray:
+        """Segment i [B] of the windows at s [B] in env units: (x, y) [B, h, 2]."""
+        first = np.asarray(s) + i.numpy() * (self.h - 1)
+        return self.raw[first[:, None] + np.arange(self.h)[None], :2]
 
     def segments(self, s: np.ndarray, i: Tensor) -> Tensor:
         """Segment i [B] of the windows at s [B]: normalised [B, h, 6]."""

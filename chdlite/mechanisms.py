@@ -48,17 +48,24 @@ class Row:
 
 
 _EVERY_LEVEL = {"classifier": "segment", "t_max": None}
+_GOAL = {"segment_reward": "goal", "cls_goal_input": True}             # the earlier default: steps before the goal
+# the authors' public guidance settings: HL scale 1.0, LL scale 0.1, 2 guide steps, t_stopgrad 2, no cut-off
+AUTHORS = {"lambda_g": 1.0, "lambda_x": 0.1, "n_guide_steps": 2, "t_stopgrad": 2, "t_max": None}
+_D4 = {"segment_reward": "subgoal", "cls_goal_input": False}          # Eq. 13's inputs, App. D.4's reward
+_GRID = ({"lambda_x": 1.0, "lambda_g": 1.0}, {"lambda_x": 10.0, "lambda_g": 0.0},
+         {"lambda_x": 10.0, "lambda_g": 1.0}, AUTHORS)
 CFG_WEIGHTS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # classifier-free guidance weights w tried on validation
 ROWS = (
     Row("BHD (HL classifier)", "bhd", False, {}, {}, ({"lambda_g": 0.1}, {"lambda_g": 1.0})),
     Row("hl_x0, no classifier", "chd", False, {"ll_subgoal_input": "hl_x0"}, {"classifier": "none"}, ({},)),
-    Row("hl_x0, segment classifier", "chd", False, {"ll_subgoal_input": "hl_x0"}, {}, ({},)),
+    Row("hl_x0, segment classifier", "chd", False, {"ll_subgoal_input": "hl_x0", **_GOAL}, {}, ({},)),
     Row("cond, no classifier", "chd", True, {"ll_subgoal_input": "cond"}, {"classifier": "none"}, ({},)),
-    Row("cond, segment classifier at every level", "chd", True, {"ll_subgoal_input": "cond"}, _EVERY_LEVEL,
+    Row("cond, segment classifier at every level", "chd", True, {"ll_subgoal_input": "cond", **_GOAL}, _EVERY_LEVEL,
         ({"lambda_x": 1.0, "lambda_g": 1.0}, {"lambda_x": 10.0, "lambda_g": 0.0}, {"lambda_x": 10.0, "lambda_g": 1.0})),
     Row("cond+inpaint, no classifier", "chd", True, {"ll_subgoal_input": "cond+inpaint"}, {"classifier": "none"},
         ({},)),
-    Row("cond+inpaint, segment classifier at every level", "chd", True, {"ll_subgoal_input": "cond+inpaint"},
+    Row("cond+inpaint, segment classifier at every level", "chd", True,
+        {"ll_subgoal_input": "cond+inpaint", **_GOAL},
         _EVERY_LEVEL,
         ({"lambda_x": 1.0, "lambda_g": 1.0}, {"lambda_x": 10.0, "lambda_g": 0.0}, {"lambda_x": 10.0, "lambda_g": 1.0})),
     Row("cond + classifier-free guidance", "chd", True, {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2},
@@ -66,6 +73,16 @@ ROWS = (
     Row("cond+inpaint + classifier-free guidance", "chd", True,
         {"ll_subgoal_input": "cond+inpaint", "ll_cond_dropout": 0.2}, {"classifier": "none"},
         tuple({"ll_guidance_weight": w} for w in CFG_WEIGHTS)),
+    Row("hl_x0, segment classifier, App. D.4 reward", "chd", False, {"ll_subgoal_input": "hl_x0", **_D4}, {},
+        ({}, AUTHORS)),
+    Row("cond, segment classifier at every level, App. D.4 reward", "chd", True,
+        {"ll_subgoal_input": "cond", **_D4}, _EVERY_LEVEL, _GRID),
+    Row("cond, mismatched-pair classifier at every level", "chd", True,
+        {"ll_subgoal_input": "cond", **_D4, "cls_mismatch": 0.5}, _EVERY_LEVEL, _GRID),
+    Row("cond + classifier-free guidance + mismatched-pair classifier", "chd", True,
+        {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2, **_D4, "cls_mismatch": 0.5}, _EVERY_LEVEL,
+        tuple({"ll_guidance_weight": w, **lam} for w in (8.0, 16.0, 32.0)
+              for lam in ({"lambda_x": 1.0, "lambda_g": 1.0}, AUTHORS))),
 )
 
 

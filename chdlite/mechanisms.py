@@ -124,7 +124,7 @@ def run_row(row: Row, maze: str, *, episodes: int, val_episodes: int, seed: int 
     coh = _coherence_rows(test, layout)
     return {"maze": maze, "name": row.name, "kind": row.kind, "faithful": row.faithful, "model": row.model,
             "fixed": row.fixed, "grid": list(row.grid), "validation": val, "chosen": chosen,
-            "config": dataclasses.replace(cfg, **row.fixed, **chosen),
+            "config": dataclasses.replace(cfg, **{**row.fixed, **chosen}),
             "train_or_load_seconds": train_s, "test_seconds": time.perf_counter() - t1,
             "d4rl": _d4rl(test), "success": test.success, "start_cells": test.start_cells,
             "coherence": coh, "coherence_summary": coherence.summarise(coh)}

@@ -213,3 +213,41 @@ def summarise(rows) -> dict:
             entry["rate"] = entry["mean"]
         out[key] = entry
     return out
+
+
+def incoherent(row: dict) -> bool:
+    """A plan the paper's reading of Fig. 3 calls incoherent: it crosses a wall cell, or one of
+    its inner subgoals lies in a wall (``row`` is a :func:`plan_coherence` dict)."""
+    return bool(row["crosses_wall"]) or bool(row.get("subgoals_in_walls") or 0)
+
+
+def repair_cases(reference_rows, rows) -> dict:
+    """Paired episodes where the reference planner's plan is :func:`incoherent` (the cases the
+    paper says coupling fixes), and how another planner's plans of the SAME episodes fare.
+
+    Returns {"cases": [episode indices], "repaired": [those where ``rows`` is coherent],
+    "repair_rate" (None without cases), "broken": [indices where the reference is coherent and
+    ``rows`` is not], "break_rate" (over the reference's coherent episodes, None without any)}."""
+    if len(reference_rows) != len(rows):
+        raise ValueError(f"repair_cases pairs episodes: got {len(reference_rows)} reference rows and {len(rows)} rows")
+    bad_ref = [incoherent(r) for r in reference_rows]
+    bad = [incoherent(r) for r in rows]
+    cases = [k for k, b in enumerate(bad_ref) if b]
+    fine = [k for k, b in enumerate(bad_ref) if not b]
+    repaired = [k for k in cases if not bad[k]]
+    broken = [k for k in fine if bad[k]]
+    return {"cases": cases, "repaired": repaired, "repair_rate": len(repaired) / len(cases) if cases else None,
+            "broken": broken, "break_rate": len(broken) / len(fine) if fine else None}
+
+
+def scores_coherence(scores, layout: MazeLayout) -> list:
+    """One dict per episode of an evaluation (:class:`chdlite.evaluation.Scores`): its plan's
+    :func:`plan_coherence` and, prefixed ``tracked_``, its tracked path's
+    :func:`episode_coherence`."""
+    out = []
+    for ep in scores.episodes:
+        row = plan_coherence(ep.plan, layout)
+        row.update({f"tracked_{k}": v for k, v in episode_coherence(
+            ep.path, layout, layout.cell_to_xy(ep.goal_cell)).items()})
+        out.append(row)
+    return out

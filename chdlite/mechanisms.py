@@ -86,19 +86,10 @@ ROWS = (
 )
 
 
-def _d4rl(scores) -> np.ndarray:
+def d4rl_scores(scores) -> np.ndarray:
+    """Per-episode D4RL-normalised scores of a :class:`Scores` (its returns where no reference)."""
     d = scores.normalized("d4rl")
     return scores.returns if d is None else d
-
-
-def _coherence_rows(scores, layout) -> List[dict]:
-    out = []
-    for ep in scores.episodes:
-        row = coherence.plan_coherence(ep.plan, layout)
-        row.update({f"tracked_{k}": v for k, v in coherence.episode_coherence(
-            ep.path, layout, layout.cell_to_xy(ep.goal_cell)).items()})
-        out.append(row)
-    return out
 
 
 def run_row(row: Row, maze: str, *, episodes: int, val_episodes: int, seed: int = 0, val_seed: int = VAL_SEED,
@@ -114,19 +105,19 @@ def run_row(row: Row, maze: str, *, episodes: int, val_episodes: int, seed: int 
     for setting in row.grid:
         planner = base.with_options(**setting)
         s = evaluate(planner, cfg.env_id, episodes=val_episodes, seed=val_seed, reference=False, progress=False)
-        val.append({"setting": setting, "d4rl_mean": float(_d4rl(s).mean()), "success": float(s.success.mean())})
+        val.append({"setting": setting, "d4rl_mean": float(d4rl_scores(s).mean()), "success": float(s.success.mean())})
     best = max(range(len(val)), key=lambda k: (val[k]["d4rl_mean"], -k))    # ties: the first in grid order
     chosen = row.grid[best]
     t1 = time.perf_counter()
     test = evaluate(base.with_options(**chosen), cfg.env_id, episodes=episodes, seed=seed, reference=False,
                     progress=progress)
     layout = get_layout(maze)
-    coh = _coherence_rows(test, layout)
+    coh = coherence.scores_coherence(test, layout)
     return {"maze": maze, "name": row.name, "kind": row.kind, "faithful": row.faithful, "model": row.model,
             "fixed": row.fixed, "grid": list(row.grid), "validation": val, "chosen": chosen,
             "config": dataclasses.replace(cfg, **{**row.fixed, **chosen}),
             "train_or_load_seconds": train_s, "test_seconds": time.perf_counter() - t1,
-            "d4rl": _d4rl(test), "success": test.success, "start_cells": test.start_cells,
+            "d4rl": d4rl_scores(test), "success": test.success, "start_cells": test.start_cells,
             "coherence": coh, "coherence_summary": coherence.summarise(coh)}
 
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from chdlite import coherence
 import torch
 
 from chdlite.coherence import (episode_coherence, plan_coherence, points_in_walls, segment_crosses_wall,
@@ -195,3 +197,15 @@ def test_summarise():
 def test_bad_input_raises(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_repair_cases_pair_episodes_and_count_both_directions():
+    ok = {"crosses_wall": False, "subgoals_in_walls": 0}
+    wall = {"crosses_wall": True, "subgoals_in_walls": 0}
+    sub = {"crosses_wall": False, "subgoals_in_walls": 2}
+    r = coherence.repair_cases([wall, sub, ok, ok, wall], [ok, sub, wall, ok, ok])
+    assert r["cases"] == [0, 1, 4] and r["repaired"] == [0, 4] and r["repair_rate"] == 2 / 3
+    assert r["broken"] == [2] and r["break_rate"] == 1 / 2
+    assert coherence.repair_cases([ok], [wall])["repair_rate"] is None
+    with pytest.raises(ValueError, match="pairs episodes"):
+        coherence.repair_cases([ok], [ok, ok])

@@ -331,10 +331,12 @@ def test_classifier_accuracy_reports_r2_per_level(planners):
 
 
 def test_segment_classifier_reads_the_goal_only_when_asked(cache):
-    cfg = chdlite.configs.get("chd-umaze", **TINY)
-    assert cfg.cls_goal_input
+    default = chdlite.configs.get("chd-umaze", **TINY)
+    # Eq. 13 reads the pair and the segment, App. D.4's reward needs nothing else: off by default
+    assert not default.cls_goal_input and default.segment_reward == "subgoal"
+    cfg = dataclasses.replace(default, cls_goal_input=True, segment_reward="goal")
     with_goal = classifiers.build_classifier(cfg, "segment")
-    without = classifiers.build_classifier(dataclasses.replace(cfg, cls_goal_input=False), "segment")
+    without = classifiers.build_classifier(default, "segment")
     assert with_goal.embed.cond_dim == 12 and without.embed.cond_dim == 8
     assert cfg.classifier_key("segment") != dataclasses.replace(cfg, cls_goal_input=False).classifier_key("segment")
     # the HL classifier never reads it (its input holds the goal already): same key either way

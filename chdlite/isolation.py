@@ -1,0 +1,229 @@
+"""What each part of CHD's coupling buys, measured in isolation, with both LLs.
+
+    python -m chdlite.isolation --mazes umaze medium --episodes 200 --val-episodes 30
+
+CHD differs from BHD in three places at once: the sampler (both levels denoised together,
+the LL reading the HL's current subgoals), the classifier (Eq. 13's coupled segment classifier
+instead of BHD's HL classifier) and the LL -> HL feedback (its gradient moving the subgoals,
+Eq. 11). For each maze and each LL, the paper's noisy-pair LL (``"faithful"``: ``cond`` with
+classifier-free guidance, the faithful mechanism of ``chdlite.mechanisms`` that works best) and
+the book's ``"hl_x0"``, the rows are
+
+================================  =============================================================
+row                               what it is
+================================  =============================================================
+``diffuser``                      the flat planner (unguided, the registered config)
+``bhd``                           BHD, HL classifier scale lambda_g chosen on validation
+``chd[none]``                     CHD's sampler, no classifier
+``chd[hl]``                       CHD's sampler with BHD's HL classifier at BHD's chosen scale
+``chd[lambda_g=0]``               CHD with the coupled classifier guiding the LL only
+``chd``                           CHD, guidance settings chosen on validation
+================================  =============================================================
+
+and the effects are paired D4RL differences on the same test episodes:
+
+* schedule: chd[hl] - bhd (same classifier, only the sampler differs);
+* LL -> HL feedback: chd - chd[hl] and chd - chd[lambda_g=0];
+* LL guidance: chd[lambda_g=0] - chd[none];
+* total: chd - bhd and chd - diffuser.
+
+Selection: BHD's lambda_g and CHD's settings (:data:`CHD_GRID`, which holds the authors' public
+settings; for the faithful LL crossed with the classifier-free guidance weights) are chosen on
+validation episodes (seeds from ``val_seed``) by mean D4RL score; the ablations inherit the
+chosen settings and only switch their part off; the test episodes (seeds from ``seed``) never
+enter a choice. Every test plan is measured for coherence (:mod:`chdlite.coherence`) and the
+BHD plans that cross a wall or put a subgoal in one are paired with CHD's plan of the same
+episode (:func:`chdlite.coherence.repair_cases`).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+import torch
+
+import chdlite
+from chdlite import coherence
+from chdlite.envs.maps import get_layout
+from chdlite.evaluation import evaluate
+from chdlite.mechanisms import AUTHORS, VAL_SEED, d4rl_scores
+from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
+
+SCHEMA = 1
+BHD_GRID = ({"lambda_g": 0.1}, {"lambda_g": 1.0})
+CHD_GRID = ({}, AUTHORS, {"lambda_x": 10.0, "t_max": None})    # {} = the config's defaults
+LLS: Dict[str, dict] = {
+    "faithful": {"model": {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2}, "weights": (8.0, 16.0, 32.0)},
+    "hl_x0": {"model": {"ll_subgoal_input": "hl_x0"}, "weights": (1.0,)},
+}
+EFFECTS = (("schedule", "chd[hl]", "bhd"), ("feedback", "chd", "chd[hl]"), ("feedback (lambda_g)", "chd", "chd[lambda_g=0]"),
+           ("LL guidance", "chd[lambda_g=0]", "chd[none]"), ("total", "chd", "bhd"), ("total vs flat", "chd", "diffuser"))
+
+
+def _evaluate(planner, env_id, episodes, seed, progress=False):
+    return evaluate(planner, env_id, episodes=episodes, seed=seed, reference=False, progress=progress)
+
+
+def choose(planner, grid, env_id, val_episodes: int, val_seed: int) -> tuple:
+    """(the grid setting with the best mean validation D4RL score, ties to the first; the
+    validation record [{setting, d4rl_mean, success}])."""
+    val = []
+    for setting in grid:
+        s = _evaluate(planner.with_options(**setting), env_id, val_episodes, val_seed)
+        val.append({"setting": setting, "d4rl_mean": float(d4rl_scores(s).mean()), "success": float(s.success.mean())})
+    best = max(range(len(val)), key=lambda k: (val[k]["d4rl_mean"], -k))
+    return grid[best], val
+
+
+def _row(name, scores, layout, setting, extra=None):
+    coh = coherence.scores_coherence(scores, layout)
+    return {"name": name, "setting": setting, "d4rl": d4rl_scores(scores), "success": scores.success,
+            "start_cells": scores.start_cells, "coherence": coh, "coherence_summary": coherence.summarise(coh),
+            **(extra or {})}
+
+
+def run_maze(maze: str, *, episodes: int, val_episodes: int, seed: int = 0, val_seed: int = VAL_SEED,
+             budget: str = "default", lls: Sequence[str] = tuple(LLS), overrides: Optional[dict] = None,
+             progress: bool = False) -> dict:
+    """Every row of the module docstring on ``maze``; ``overrides``: model fields for every
+    hierarchical config (tests use tiny networks)."""
+    layout = get_layout(maze)
+    over = dict(overrides or {})
+    env_id = chdlite.configs.get(f"bhd-{maze}", budget, **over).env_id
+    out = {"maze": maze, "rows": {}, "selection": {}, "effects": {}, "repair": {}}
+
+    flat_over = {k: v for k, v in over.items() if k == "train_steps"}
+    flat = chdlite.train(chdlite.configs.get(f"diffuser-{maze}", budget, **flat_over), progress=progress)
+    common = {"diffuser": _row("diffuser", _evaluate(flat, env_id, episodes, seed, progress), layout, {})}
+
+    bhd = chdlite.train(chdlite.configs.get(f"bhd-{maze}", budget, **over), progress=progress)
+    bhd_setting, bhd_val = choose(bhd, BHD_GRID, env_id, val_episodes, val_seed)
+    out["selection"]["bhd"] = {"grid": list(BHD_GRID), "validation": bhd_val, "chosen": bhd_setting}
+    common["bhd"] = _row("bhd", _evaluate(bhd.with_options(**bhd_setting), env_id, episodes, seed, progress),
+                         layout, bhd_setting)
+    for ll in lls:
+        spec = LLS[ll]
+        cfg = chdlite.configs.get(f"chd-{maze}", budget, **{**over, **spec["model"]})
+        t0 = time.perf_counter()
+        base = chdlite.train(dataclasses.replace(cfg, classifier="segment"), progress=progress)
+        train_s = time.perf_counter() - t0
+        weights = [{"ll_guidance_weight": w} if w != 1.0 else {} for w in spec["weights"]]
+        grid = tuple({**w, **g} for w in weights for g in CHD_GRID)
+        chosen, val = choose(base, grid, env_id, val_episodes, val_seed)
+        cfg_w = {"ll_guidance_weight": chosen["ll_guidance_weight"]} if "ll_guidance_weight" in chosen else {}
+        out["selection"][f"chd/{ll}"] = {"grid": list(grid), "validation": val, "chosen": chosen,
+                                         "train_or_load_seconds": train_s}
+        rows = dict(common)
+        variants = {"chd": chosen, "chd[none]": {**cfg_w, "classifier": "none"},
+                    "chd[hl]": {**cfg_w, "classifier": "hl", **bhd_setting},
+                    "chd[lambda_g=0]": {**chosen, "lambda_g": 0.0}}
+        for name, setting in variants.items():
+            s = _evaluate(base.with_options(**setting), env_id, episodes, seed, progress)
+            rows[name] = _row(name, s, layout, setting)
+        for name, r in rows.items():
+            assert np.array_equal(r["start_cells"], rows["bhd"]["start_cells"])     # the same test episodes
+        out["rows"][ll] = rows
+        out["effects"][ll] = [{"effect": e, "a": a, "b": b, "metric": "d4rl",
+                               **paired_difference(rows[a]["d4rl"], rows[b]["d4rl"])} for e, a, b in EFFECTS]
+        out["repair"][ll] = coherence.repair_cases(rows["bhd"]["coherence"], rows["chd"]["coherence"])
+    return out
+
+
+def run(mazes: Sequence[str], *, episodes: int = 200, val_episodes: int = 30, seed: int = 0,
+        val_seed: int = VAL_SEED, budget: str = "default", lls: Sequence[str] = tuple(LLS),
+        overrides: Optional[dict] = None, out: Optional[Path] = None, command: str = "",
+        progress: bool = True) -> dict:
+    """:func:`run_maze` on every maze, written to ``out`` after each maze."""
+    if val_seed < seed + episodes and seed < val_seed + val_episodes:
+        raise ValueError(f"validation seeds {val_seed}..{val_seed + val_episodes - 1} overlap the test seeds "
+                         f"{seed}..{seed + episodes - 1}: settings must be chosen on episodes the table never uses")
+    unknown = set(lls) - set(LLS)
+    if unknown or not lls:
+        raise ValueError(f"unknown LLs {sorted(unknown)}; choose among {list(LLS)}")
+    commit, dirty = git_state()
+    res = {"schema": SCHEMA, "complete": False, "command": command, "budget": budget, "commit": commit,
+           "dirty": dirty, "machine": machine_info(), "torch_threads": torch.get_num_threads(), "seed": seed,
+           "episodes": episodes, "val_seed": val_seed, "val_episodes": val_episodes, "lls": list(lls),
+           "llspec": LLS, "selection_rule": "the grid setting with the best mean D4RL score on the validation episodes",
+           "mazes": []}
+    t0 = time.perf_counter()
+    for maze in mazes:
+        res["mazes"].append(run_maze(maze, episodes=episodes, val_episodes=val_episodes, seed=seed,
+                                     val_seed=val_seed, budget=budget, lls=lls, overrides=overrides,
+                                     progress=progress))
+        res["wall_seconds"] = time.perf_counter() - t0
+        if out is not None:
+            write_json_atomic(out, jsonable(res))
+    res["complete"] = True
+    if out is not None:
+        write_json_atomic(out, jsonable(res))
+    return res
+
+
+def _pm(x) -> str:
+    x = np.asarray(x, dtype=np.float64)
+    return f"{x.mean():6.1f} ± {x.std(ddof=1) / np.sqrt(x.size):4.1f}" if x.size > 1 else f"{x.mean():6.1f}"
+
+
+def table(results) -> str:
+    """Per maze and LL: each row's success, D4RL (mean ± s.e.), planned path length, share of
+    plans crossing a wall, tracked wall contacts and steps to the goal (medians); then the
+    paired effects and the repair rate."""
+    if isinstance(results, (str, Path)):
+        results = json.loads(Path(results).read_text(encoding="utf-8"))
+    lines = [f"{results['episodes']} paired test episodes (seeds {results['seed']}..), settings chosen on "
+             f"{results['val_episodes']} validation episodes (seeds {results['val_seed']}..); commit "
+             f"{str(results.get('commit'))[:10]}{' (dirty)' if results.get('dirty') else ''}"
+             f"{'' if results.get('complete') else '  [PARTIAL]'}"]
+    for m in results["mazes"]:
+        for ll, rows in m["rows"].items():
+            lines += ["", f"## {m['maze']}, LL: {ll}",
+                      f"{'row':18s} {'success':>8s} {'D4RL':>14s} {'path':>6s} {'crosses':>8s} {'contacts':>9s} "
+                      f"{'steps':>6s}  setting"]
+            for name, r in rows.items():
+                c = r["coherence_summary"]
+                med = lambda k: c[k]["median"] if c.get(k) and c[k]["median"] is not None else float("nan")
+                lines.append(f"{name:18s} {100 * np.mean(r['success']):7.0f}% {_pm(r['d4rl']):>14s} "
+                             f"{med('path_length'):6.1f} {100 * c['crosses_wall']['rate']:7.0f}% "
+                             f"{med('tracked_wall_contacts'):9.1f} {med('tracked_steps_to_goal'):6.0f}  {r['setting']}")
+            for e in m["effects"][ll]:
+                lines.append(f"  {e['effect']:20s} {e['a']:>16s} - {e['b']:<16s} {e['mean']:+6.1f} ± {e['se']:4.1f}")
+            rp = m["repair"][ll]
+            rate = "n/a" if rp["repair_rate"] is None else f"{100 * rp['repair_rate']:.0f} %"
+            brk = "n/a" if rp["break_rate"] is None else f"{100 * rp['break_rate']:.0f} %"
+            lines.append(f"  incoherent BHD plans: {len(rp['cases'])}; CHD coherent on {len(rp['repaired'])} of them "
+                         f"({rate}); CHD incoherent where BHD was not: {len(rp['broken'])} ({brk})")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mazes", nargs="+", default=["umaze", "medium"], choices=["umaze", "medium", "large"])
+    ap.add_argument("--episodes", type=int, default=200, help="paired test episodes per row")
+    ap.add_argument("--val-episodes", type=int, default=30, help="validation episodes per grid setting")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-seed", type=int, default=VAL_SEED)
+    ap.add_argument("--budget", default="default", choices=["default", "full"])
+    ap.add_argument("--lls", nargs="+", default=list(LLS), choices=list(LLS))
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for planning")
+    ap.add_argument("--out", default=None, help="default: results/isolation-<budget>-<mazes>.json")
+    a = ap.parse_args(argv)
+    if a.episodes < 2 or a.val_episodes < 1:
+        ap.error("--episodes must be >= 2 and --val-episodes >= 1")
+    torch.set_num_threads(a.threads)
+    out = Path(a.out) if a.out else REPO_ROOT / "results" / f"isolation-{a.budget}-{'-'.join(a.mazes)}.json"
+    res = run(a.mazes, episodes=a.episodes, val_episodes=a.val_episodes, seed=a.seed, val_seed=a.val_seed,
+              budget=a.budget, lls=a.lls, out=out, command="python -m chdlite.isolation " + " ".join(sys.argv[1:]))
+    print(table(res))
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,4 +1,4 @@
-"""Plan latency of Diffuser, BHD and CHD with the same number of diffusion steps T (Table 4).
+"""Plan latency of Diffuser, BHD and CHD with the same number of diffusion steps T (Table 3).
 
 Used by ``benchmarks/plan_latency.py`` (the command line) and chapter 6. All three planners use
 the same LL/flat network (a TemporalUnet of the hierarchical config's ``ll_dim`` x

@@ -26,14 +26,14 @@ MAZE_RESULTS = {
     },
 }
 
-#: Table 3 (ablations), averages over U-maze, Medium and Large (maze rows, 150 trials each).
+#: Table 2 (ablations), averages over U-maze, Medium and Large (maze rows, 150 trials each).
 #: Keys: "none" = w/o classifier, "hl" = HL classifier only, "trajectory" = w/o segment-wise.
 ABLATIONS = {
     "maze2d": {"none": (122.5, 6.3), "hl": (138.1, 3.4), "trajectory": (142.1, 4.5), "chd": (157.1, 3.6)},
     "multi2d": {"none": (142.4, 4.8), "hl": (146.9, 5.0), "trajectory": (152.2, 5.3), "chd": (165.6, 3.7)},
 }
 
-#: Table 4, maze navigation, 8x RTX A5000: training hours to convergence, seconds per plan.
+#: Table 3, maze navigation, 8x RTX A5000: training hours to convergence, seconds per plan.
 TIMES = {
     "train_hours": {"diffuser": 15.0, "bhd": 5.0, "chd": 5.2},
     "sample_seconds": {"diffuser": 1.51, "bhd": 0.95, "chd": 0.54},

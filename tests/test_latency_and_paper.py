@@ -47,7 +47,7 @@ def test_paper_numbers_lookup():
         paper.maze_score("chd", "umaze", "kitchen")
     with pytest.raises(KeyError, match="no 'jdm'"):
         paper.maze_score("jdm", "umaze")
-    # Table 3's CHD column is the mean of Fig. 3's CHD row (the paper's own consistency)
+    # Table 2's CHD column is the mean of Fig. 3's CHD row (the paper's own consistency)
     chd = [paper.MAZE_RESULTS["maze2d"][m]["chd"][0] for m in ("umaze", "medium", "large")]
     assert abs(sum(chd) / 3 - paper.ABLATIONS["maze2d"]["chd"][0]) < 0.1
 

@@ -6,8 +6,9 @@ CHD differs from BHD in three places at once: the sampler (both levels denoised 
 the LL reading the HL's current subgoals), the classifier (Eq. 13's coupled segment classifier
 instead of BHD's HL classifier) and the LL -> HL feedback (its gradient moving the subgoals,
 Eq. 11). For each maze and each LL, the paper's noisy-pair LL (``"faithful"``: ``cond`` with
-classifier-free guidance, the faithful mechanism of ``chdlite.mechanisms`` that works best) and
-the book's ``"hl_x0"``, the rows are
+classifier-free guidance and the mismatched-pair segment classifier, the faithful mechanisms of
+``chdlite.mechanisms`` that came closest to BHD) and the book's ``"hl_x0"`` (with the default
+segment classifier), the rows are
 
 ================================  =============================================================
 row                               what it is
@@ -59,7 +60,10 @@ SCHEMA = 1
 BHD_GRID = ({"lambda_g": 0.1}, {"lambda_g": 1.0})
 CHD_GRID = ({}, AUTHORS, {"lambda_x": 10.0, "t_max": None})    # {} = the config's defaults
 LLS: Dict[str, dict] = {
-    "faithful": {"model": {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2}, "weights": (8.0, 16.0, 32.0)},
+    # the paper's noisy-pair LL with classifier-free guidance, and a segment classifier that has also
+    # seen mismatched pairs (chdlite.mechanisms: the faithful rows that came closest to BHD)
+    "faithful": {"model": {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2, "cls_mismatch": 0.5},
+                 "weights": (8.0, 16.0, 32.0)},
     "hl_x0": {"model": {"ll_subgoal_input": "hl_x0"}, "weights": (1.0,)},
 }
 EFFECTS = (("schedule", "chd[hl]", "bhd"), ("feedback", "chd", "chd[hl]"), ("feedback (lambda_g)", "chd", "chd[lambda_g=0]"),

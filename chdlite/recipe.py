@@ -1,0 +1,101 @@
+"""What a maze needs before its comparisons mean anything: BHD's training recipe, searched.
+
+    python -m chdlite.recipe --maze large --val-episodes 30
+
+Each candidate of :data:`CANDIDATES` replaces model fields of the registered ``bhd-<maze>``
+config; the command trains it (or loads it from the cache), evaluates it on validation episodes
+(seeds from ``chdlite.mechanisms.VAL_SEED``, never the test seeds of the tables), and records
+success, D4RL score, the coherence of its plans (share of plans with an inner subgoal inside a
+wall, states inside walls) and the CPU seconds each component took to train. It writes
+``results/recipe-<budget>-<maze>.json``; :func:`table` prints it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+import chdlite
+from chdlite import coherence
+from chdlite.envs.maps import get_layout
+from chdlite.evaluation import evaluate
+from chdlite.mechanisms import VAL_SEED, d4rl_scores
+from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
+
+CANDIDATES = (
+    ("registered default", {}),
+    ("3x steps", {"train_steps": 4500}),
+    ("3x steps, HL batch 256", {"train_steps": 4500, "batch_size": 256}),
+    ("3x steps, HL batch 256, HL width 64", {"train_steps": 4500, "batch_size": 256, "hl_dim": 64}),
+)
+
+
+def train_seconds(planner) -> dict:
+    """CPU seconds each trained component of a hierarchical planner took, from its checkpoints."""
+    return {k: float(v["extra"]["train_seconds"]) for k, v in planner.payloads.items() if v is not None}
+
+
+def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: int = VAL_SEED,
+        budget: str = "default", out: Optional[Path] = None, command: str = "", progress: bool = False) -> dict:
+    layout = get_layout(maze)
+    commit, dirty = git_state()
+    res = {"maze": maze, "budget": budget, "commit": commit, "dirty": dirty, "machine": machine_info(),
+           "val_seed": val_seed, "val_episodes": val_episodes, "command": command, "candidates": []}
+    for name, model in candidates:
+        cfg = chdlite.configs.get(f"bhd-{maze}", budget, **model)
+        t0 = time.perf_counter()
+        planner = chdlite.train(cfg, progress=progress)
+        load_s = time.perf_counter() - t0
+        s = evaluate(planner, cfg.env_id, episodes=val_episodes, seed=val_seed, reference=False, progress=progress)
+        coh = coherence.scores_coherence(s, layout)
+        summ = coherence.summarise(coh)
+        res["candidates"].append({
+            "name": name, "model": model, "success": s.success, "d4rl": d4rl_scores(s),
+            "train_seconds": train_seconds(planner), "load_seconds": load_s,
+            "subgoal_in_wall_rate": float(np.mean([(r["subgoals_in_walls"] or 0) > 0 for r in coh])),
+            "states_in_walls": summ["states_in_walls"]["mean"], "crosses_wall": summ["crosses_wall"]["rate"]})
+        if out is not None:
+            write_json_atomic(out, jsonable(res))
+    return res
+
+
+def table(res) -> str:
+    if isinstance(res, (str, Path)):
+        res = json.loads(Path(res).read_text(encoding="utf-8"))
+    lines = [f"BHD on {res['maze']}, {res['val_episodes']} validation episodes (seeds {res['val_seed']}..), "
+             f"commit {str(res.get('commit'))[:10]}",
+             f"{'candidate':40s} {'success':>8s} {'D4RL':>14s} {'subgoal in wall':>16s} {'states in walls':>16s} "
+             f"{'train CPU s (HL + LL + cls)':>28s}"]
+    for c in res["candidates"]:
+        d = np.asarray(c["d4rl"], dtype=np.float64)
+        ts = c["train_seconds"]
+        lines.append(f"{c['name']:40s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
+                     f"{100 * c['subgoal_in_wall_rate']:15.0f}% {100 * c['states_in_walls']:15.0f}% "
+                     f"{' + '.join(f'{v:.0f}' for v in ts.values()):>28s}")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--maze", default="large", choices=["umaze", "medium", "large"])
+    ap.add_argument("--val-episodes", type=int, default=30)
+    ap.add_argument("--budget", default="default", choices=["default", "full"])
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    out = Path(a.out) if a.out else REPO_ROOT / "results" / f"recipe-{a.budget}-{a.maze}.json"
+    res = run(a.maze, val_episodes=a.val_episodes, budget=a.budget, out=out,
+              command="python -m chdlite.recipe " + " ".join(sys.argv[1:]))
+    print(table(res))
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -224,11 +224,13 @@ class HierConfig:
     ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts:
     ``"subgoal"``, the default, its steps before its own subgoal is reached, App. D.4's
     definition, ``data.subgoal_segment_rewards``; ``"goal"``, its steps before the plan's goal is
-    reached, ``data.segment_rewards``. The two choices are linked: the "subgoal" reward is a
+    reached, ``data.segment_rewards``, the reading of App. E.1, which names HDMI's "steps
+    before reaching the goal" for the maze experiments; the paper's two appendices disagree).
+    The two choices are linked: the "subgoal" reward is a
     function of the segment and its pair, all that Eq. 13's p_phi(O_i | g_{t,i}, tau^x_{t,i})
     reads, so ``cls_goal_input`` is off by default; the "goal" reward depends on where the goal
     is, so it needs ``cls_goal_input=True``. BHD's HL classifier always regresses the window's
-    return, steps before the goal, App. B),
+    return, steps before the goal, App. B and E.1),
     ``cls_mismatch`` (with the "subgoal" reward: the probability that a segment classifier
     training example shows another window's pair, scored by ``data.reward_to_subgoal``; this
     book's mechanism, not the paper's),
@@ -405,8 +407,14 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
     # it) and its segments miss their subgoals; ll_subgoal_input="cond" is the faithful variant.
     ll_input = {"ll_subgoal_input": "hl_x0"} if kind == "chd" else {}
     if budget == "full":
-        # Table 5: HL horizon 5/12/16 subgoals, LL horizon 32 (interval 31), 32 diffusion steps
-        # at both levels; Diffuser-size U-Nets (32 x (1, 4, 8)) and a D4RL-size stream.
+        # What the paper gives (Table 5): HL horizon 5/12/16 subgoals, LL horizon 32 (segment
+        # interval 31), 32 diffusion steps at both levels. What it is silent on, taken here from
+        # Diffuser's public maze2d code: U-Net sizes (32 x (1, 4, 8)), batch, a D4RL-size stream.
+        # Also silent: the HL width, learning rate, training steps, classifier architecture and the
+        # guidance settings (lambda_g, lambda_x, n_guide_steps, t_stopgrad, t_max); the authors'
+        # public code uses HL scale 1.0, LL scale 0.1, 2 guide steps, t_stopgrad 2 and no upper
+        # cut-off (chdlite.mechanisms.AUTHORS), which the comparisons choose between on validation
+        # seeds. The segment reward: App. D.4 (the default) and E.1 disagree (see HierConfig).
         return HierConfig(name=f"{kind}-{maze}", budget=budget, kind=kind,
                           data=DataConfig(maze=maze, n_steps=1_000_000), n_subgoals=K,
                           hl_dim=32, hl_dim_mults=(1, 2, 4), ll_dim=32, ll_dim_mults=(1, 4, 8),

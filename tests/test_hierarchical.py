@@ -504,8 +504,9 @@ def test_subgoal_segment_reward_counts_steps_to_the_own_subgoal(cache):
     with pytest.raises(ValueError, match="target"):
         data_lib.segment_rewards(w, K, h, target="horizon")
     # the config's choice reaches the classifier's data and key
-    cfg = chdlite.configs.get("chd-umaze", **TINY)
-    sub = dataclasses.replace(cfg, segment_reward="subgoal")
+    sub = chdlite.configs.get("chd-umaze", **TINY)
+    assert sub.segment_reward == "subgoal"                 # App. D.4's reading is the default
+    cfg = dataclasses.replace(sub, segment_reward="goal", cls_goal_input=True)
     assert cfg.key("classifier", "segment") != sub.key("classifier", "segment") and cfg.key("ll") == sub.key("ll")
     hd = hierarchical_data.HierData(sub)
     s = hd.starts[:8]

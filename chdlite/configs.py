@@ -221,16 +221,19 @@ class HierConfig:
     ``batch_size`` (HL windows per step), ``ll_batch_size`` (segments per LL step),
     ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
-    ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts:
-    ``"subgoal"``, the default, its steps before its own subgoal is reached, App. D.4's
-    definition, ``data.subgoal_segment_rewards``; ``"goal"``, its steps before the plan's goal is
-    reached, ``data.segment_rewards``, the reading of App. E.1, which names HDMI's "steps
-    before reaching the goal" for the maze experiments; the paper's two appendices disagree).
-    The two choices are linked: the "subgoal" reward is a
-    function of the segment and its pair, all that Eq. 13's p_phi(O_i | g_{t,i}, tau^x_{t,i})
-    reads, so ``cls_goal_input`` is off by default; the "goal" reward depends on where the goal
-    is, so it needs ``cls_goal_input=True``. BHD's HL classifier always regresses the window's
-    return, steps before the goal, App. B and E.1),
+    ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts; the
+    paper's appendices disagree. ``"goal"``, the default: a segment's steps before the plan's
+    goal is reached, ``data.segment_rewards``, what App. E.1 names for the maze experiments
+    (HDMI's "negative number of steps before reaching the goal", for BHD's and CHD's
+    classifiers). ``"subgoal"``: its steps before its own subgoal is reached,
+    ``data.subgoal_segment_rewards``, App. D.4's "spent time steps to achieve the subgoal". The
+    choice is linked to ``cls_goal_input``: the "subgoal" reward is a function of the segment
+    and its pair, all that Eq. 13's p_phi(O_i | g_{t,i}, tau^x_{t,i}) reads, so it runs with the
+    goal input off; the "goal" reward depends on where the goal is, so it needs the goal as a
+    third input, on by default, a deviation from Eq. 13. Measured with the book's CHD
+    (``results/mechanisms-default-<maze>[-d4].json``), App. D.4's reward scored below App. E.1's
+    on both mazes, which is why it is not the default. BHD's HL classifier always regresses the
+    window's return, steps before the goal, App. B and E.1),
     ``cls_mismatch`` (with the "subgoal" reward: the probability that a segment classifier
     training example shows another window's pair, scored by ``data.reward_to_subgoal``; this
     book's mechanism, not the paper's),
@@ -253,7 +256,7 @@ class HierConfig:
     ll_subgoal_input: str = _model("cond", key=(LL,), derived=True)   # "cond" | "cond+inpaint" | "hl_x0"
     ll_endpoint_cond: bool = _model(True, key=(LL,), derived=True)
     ll_cond_dropout: float = _model(0.0, key=(LL,))   # noisy-pair LL: P(pair dropped) in training (CFG)
-    cls_goal_input: bool = _model(False, key=(CLS,), derived=True)
+    cls_goal_input: bool = _model(True, key=(CLS,), derived=True)
     cls_dim: int = _model(16, key=(CLS,), as_="dim")
     cls_dim_mults: Tuple[int, ...] = _model((1, 2, 4), key=(CLS,), as_="dim_mults")
     cls_hidden: int = _model(256, key=(CLS,), as_="hidden")
@@ -268,7 +271,7 @@ class HierConfig:
     ema_decay: float = _model(0.995)
     seed: int = _model(0)
     reward_threshold: float = _model(0.5, key=(CLS,))
-    segment_reward: str = _model("subgoal", key=(CLS,), derived=True)   # "subgoal" (App. D.4) | "goal"
+    segment_reward: str = _model("goal", key=(CLS,), derived=True)   # "goal" (App. E.1) | "subgoal" (App. D.4)
     cls_mismatch: float = _model(0.0, key=(CLS,), derived=True)   # segment classifier: P(another window's pair)
     model_format: int = _model(MODEL_FORMAT)
     # -- sampling only (never part of a cache key) --
@@ -414,7 +417,7 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
         # guidance settings (lambda_g, lambda_x, n_guide_steps, t_stopgrad, t_max); the authors'
         # public code uses HL scale 1.0, LL scale 0.1, 2 guide steps, t_stopgrad 2 and no upper
         # cut-off (chdlite.mechanisms.AUTHORS), which the comparisons choose between on validation
-        # seeds. The segment reward: App. D.4 (the default) and E.1 disagree (see HierConfig).
+        # seeds. The segment reward: App. E.1 (the default) and D.4 disagree (see HierConfig).
         return HierConfig(name=f"{kind}-{maze}", budget=budget, kind=kind,
                           data=DataConfig(maze=maze, n_steps=1_000_000), n_subgoals=K,
                           hl_dim=32, hl_dim_mults=(1, 2, 4), ll_dim=32, ll_dim_mults=(1, 4, 8),

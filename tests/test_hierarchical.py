@@ -331,12 +331,11 @@ def test_classifier_accuracy_reports_r2_per_level(planners):
 
 
 def test_segment_classifier_reads_the_goal_only_when_asked(cache):
-    default = chdlite.configs.get("chd-umaze", **TINY)
-    # Eq. 13 reads the pair and the segment, App. D.4's reward needs nothing else: off by default
-    assert not default.cls_goal_input and default.segment_reward == "subgoal"
-    cfg = dataclasses.replace(default, cls_goal_input=True, segment_reward="goal")
+    cfg = chdlite.configs.get("chd-umaze", **TINY)
+    # App. E.1's reward counts steps before the goal, which the segment and its pair cannot tell
+    assert cfg.cls_goal_input and cfg.segment_reward == "goal"
     with_goal = classifiers.build_classifier(cfg, "segment")
-    without = classifiers.build_classifier(default, "segment")
+    without = classifiers.build_classifier(dataclasses.replace(cfg, cls_goal_input=False), "segment")
     assert with_goal.embed.cond_dim == 12 and without.embed.cond_dim == 8
     assert cfg.classifier_key("segment") != dataclasses.replace(cfg, cls_goal_input=False).classifier_key("segment")
     # the HL classifier never reads it (its input holds the goal already): same key either way
@@ -504,9 +503,9 @@ def test_subgoal_segment_reward_counts_steps_to_the_own_subgoal(cache):
     with pytest.raises(ValueError, match="target"):
         data_lib.segment_rewards(w, K, h, target="horizon")
     # the config's choice reaches the classifier's data and key
-    sub = chdlite.configs.get("chd-umaze", **TINY)
-    assert sub.segment_reward == "subgoal"                 # App. D.4's reading is the default
-    cfg = dataclasses.replace(sub, segment_reward="goal", cls_goal_input=True)
+    cfg = chdlite.configs.get("chd-umaze", **TINY)
+    assert cfg.segment_reward == "goal"                    # App. E.1's reading is the default
+    sub = dataclasses.replace(cfg, segment_reward="subgoal", cls_goal_input=False)
     assert cfg.key("classifier", "segment") != sub.key("classifier", "segment") and cfg.key("ll") == sub.key("ll")
     hd = hierarchical_data.HierData(sub)
     s = hd.starts[:8]

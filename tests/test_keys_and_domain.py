@@ -61,6 +61,8 @@ def test_each_model_field_changes_a_key_and_each_sampling_field_none(kind):
             continue
         # BHD guides with the HL classifier only, and its LL takes no dropout
         extra = {"classifier": "hl", "ll_cond_dropout": 0.0} if name == "kind" else {}
+        if name == "cls_mismatch":
+            extra = {"segment_reward": "subgoal"}     # mismatched pairs are scored with App. D.4's reward
         other = dataclasses.replace(base, **{name: _other_value(base, name)}, **extra)
         after = _keys(other)
         changed = [c for c in COMPONENTS if after[c] != before[c]]

@@ -70,7 +70,8 @@ def test_reward_to_subgoal_reached_and_missed():
 
 
 def test_mismatched_pairs_are_scored_against_the_pair_they_show():
-    cfg = configs.get("chd-umaze", ll_subgoal_input="cond", data={"n_steps": 20_000})
+    cfg = configs.get("chd-umaze", ll_subgoal_input="cond", segment_reward="subgoal", cls_goal_input=False,
+                      data={"n_steps": 20_000})
     hd, d = HierData(cfg), GaussianDiffusion.for_config(cfg)
     mis = dataclasses.replace(cfg, cls_mismatch=0.5)
     x0, t0, c0, r0 = noisy_classifier_inputs(cfg, d, hd, 512, torch.Generator().manual_seed(3), "segment")

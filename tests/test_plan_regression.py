@@ -12,11 +12,6 @@ trainer used to build a throwaway HL network before the LL, which moved the LL's
 along torch's global generator; the unified LL trainer builds only the LL, as BHD's always did.
 With that one line put back, all seventeen plans match the pins recorded before the refactor.
 
-A second change, also on purpose: the segment classifier's default became App. D.4's reward and
-Eq. 13's inputs (``segment_reward="subgoal"``, ``cls_goal_input=False``, issue 8), which changes
-the nine cases that plan with a segment or trajectory classifier. With ``segment_reward="goal",
-cls_goal_input=True`` in ``TINY_HIER`` all sixteen match the earlier pins.
-
 ``python tests/test_plan_regression.py`` prints the current hashes in the form of ``PINS``.
 """
 import hashlib
@@ -56,17 +51,17 @@ PINS = {
     "bhd-hl": "d66a007a5bd9fc95",
     "bhd-none": "e4825caa7e4fce39",
     "bhd-given-subgoals": "5f49bc13a46eac74",
-    "chd-hlx0-segment-async": "3b823fbb71862443",
-    "chd-hlx0-segment-sync": "100f3c4b87b18a26",
+    "chd-hlx0-segment-async": "cc5c419a62b049d8",
+    "chd-hlx0-segment-sync": "3c23363fcb81ae95",
     "chd-hlx0-hl": "4492c408158bc7ac",
-    "chd-hlx0-trajectory": "a8acba12751180cb",
+    "chd-hlx0-trajectory": "ad4750e8cd558f79",
     "chd-hlx0-none": "000cf5955ec55918",
-    "chd-hlx0-lambda_g0": "f57d6d9ada1eedcc",
-    "chd-hlx0-2steps-stopgrad1": "1da360a62965a83c",
-    "chd-cond-segment-async": "fc89e2b92787c5c0",
-    "chd-cond-segment-sync": "78bb8a7ed931e5f8",
-    "chd-condinpaint-segment-async": "12a43b14f6d24468",
-    "chd-condinpaint-segment-sync": "3c52f66a31383301",
+    "chd-hlx0-lambda_g0": "caf4ae6d7437bf19",
+    "chd-hlx0-2steps-stopgrad1": "dd4b42fc62f2c883",
+    "chd-cond-segment-async": "4069fcfc9025a839",
+    "chd-cond-segment-sync": "3466ba731fc2d844",
+    "chd-condinpaint-segment-async": "43179f627e13ee45",
+    "chd-condinpaint-segment-sync": "9cd0607c93e0d36b",
 }
 
 

@@ -211,6 +211,9 @@ class HierConfig:
       the LL also learns a segment prior without it; ``ll_guidance_weight`` w then mixes the two
       at sampling time, out = out_null + w (out_pair - out_null) (classifier-free guidance, Ho and
       Salimans 2022; w = 1 is the plain conditional LL).
+    * ``ll_resample`` U (CHD, sampling): each LL step is taken U times, the first U - 1 results
+      noised back one level, in the style of RePaint (Lugmayr et al. 2022), so the free states
+      can settle around the endpoints the LL is given (``CHDPlanner.ll_step_resampled``).
 
     Model fields: ``data``; ``n_subgoals`` K (N = K-1 segments); ``h`` states per segment
     (segment interval h-1); ``n_diffusion_steps`` T (HL and LL share one schedule); ``predict``
@@ -286,6 +289,7 @@ class HierConfig:
     intra_op_threads: Optional[int] = _sampling(None)   # torch threads in a threaded round (None: cores // 2)
     trace: bool = _sampling(True)              # run the HL / LL denoisers as torch.jit traces when planning
     ll_guidance_weight: float = _sampling(1.0)  # classifier-free guidance weight w on the LL's pair (1: none)
+    ll_resample: int = _sampling(1)            # CHD: RePaint-style passes per LL step (1: none)
 
     LABEL_FIELDS = ("name", "budget")
 
@@ -320,6 +324,8 @@ class HierConfig:
             raise ValueError("ll_cond_dropout trains the noisy-pair LL for classifier-free guidance; the "
                              f"inpainting LL (kind {self.kind!r}, ll_subgoal_input {self.ll_subgoal_input!r}) "
                              "reads no noisy pair")
+        if isinstance(self.ll_resample, bool) or not isinstance(self.ll_resample, int) or self.ll_resample < 1:
+            raise ValueError(f"ll_resample must be an integer >= 1, got {self.ll_resample!r}")
         if not math.isfinite(self.ll_guidance_weight):
             raise ValueError(f"ll_guidance_weight must be finite, got {self.ll_guidance_weight}")
         if self.ll_guidance_weight != 1.0 and self.ll_cond_dropout == 0:

@@ -83,6 +83,8 @@ ROWS = (
         {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2, **_D4, "cls_mismatch": 0.5}, _EVERY_LEVEL,
         tuple({"ll_guidance_weight": w, **lam} for w in (8.0, 16.0, 32.0)
               for lam in ({"lambda_x": 1.0, "lambda_g": 1.0}, AUTHORS))),
+    Row("cond+inpaint + RePaint resampling", "chd", True, {"ll_subgoal_input": "cond+inpaint"},
+        {"classifier": "none"}, ({"ll_resample": 2}, {"ll_resample": 4})),
 )
 
 

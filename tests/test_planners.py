@@ -66,3 +66,26 @@ def test_unknown_config_and_budget_are_clear_errors():
         chdlite.configs.get("diffuser-umaze", budget="huge")
     with pytest.raises(TypeError, match="no field"):
         chdlite.configs.get("diffuser-umaze", hoizon=64)
+
+
+def test_repaint_resampling_is_off_by_default_and_deterministic(isolated_cache):
+    import dataclasses
+    import chdlite
+    tiny = dict(train_steps=4, cls_train_steps=4, n_diffusion_steps=3, n_subgoals=3, h=8, hl_dim=8,
+                hl_dim_mults=(1, 2), ll_dim=8, ll_dim_mults=(1, 2), cls_dim=8, cls_dim_mults=(1, 2), cls_hidden=16,
+                batch_size=4, ll_batch_size=4, cls_batch_size=4, data=dict(n_steps=3000), snapshot_every=0,
+                ll_subgoal_input="cond+inpaint", parallel="serial")
+    p = chdlite.train(chdlite.configs.get("chd-umaze", **tiny), progress=False)
+    obs, goal = np.array([-1.0, -1.0, 0.0, 0.0]), np.array([-1.0, 1.0])
+    base = p.plan(obs, goal, seed=1)
+    again = p.with_options(ll_resample=1).plan(obs, goal, seed=1)
+    np.testing.assert_array_equal(base.states, again.states)
+    r1, r2 = (p.with_options(ll_resample=3).plan(obs, goal, seed=1) for _ in range(2))
+    np.testing.assert_array_equal(r1.states, r2.states)                      # its extra draws are seeded
+    assert not np.allclose(r1.states, base.states)
+    assert r1.info["ll_calls"] == 3 * base.info["ll_calls"]
+    sync = p.with_options(ll_resample=2, schedule_mode="sync").plan(obs, goal, seed=1)
+    assert sync.info["ll_calls"] == 2 * p.cfg.n_diffusion_steps
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="ll_resample"):
+            dataclasses.replace(p.cfg, ll_resample=bad)

@@ -76,6 +76,7 @@ class PlanContext:
     cond_g: Inpaint
     cond_x: Inpaint
     hl_classifier_calls: list = field(default_factory=list)
+    rng: Optional[torch.Generator] = None      # the extra draws of ``ll_resample`` (RePaint)
 
     def inpaint(self, tau_g: Tensor, tau_x: Tensor) -> Tuple[Tensor, Tensor]:
         """(tau^g, tau^x) with the plan's start and goal written in, as every classifier call sees them."""
@@ -142,6 +143,24 @@ class CHDPlanner(H.HierPlanner):
         # the endpoint outputs carry no loss; the classifier reads the mean with the pair in place
         post.mean = segment_endpoint_condition(tau_g, self.cfg.h)(post.mean)
         return post
+
+    def ll_step_resampled(self, tau_x: Tensor, t: int, tau_g: Tensor, tau_g_in: Optional[Tensor],
+                          g0_hat: Optional[Tensor], ctx: PlanContext) -> Posterior:
+        """:meth:`ll_step_mean` with ``ll_resample`` U > 1 resampling passes in the style of
+        RePaint (Lugmayr et al. 2022; this book's mechanism, not the paper's): U - 1 times, take
+        the step t -> t-1 with fresh noise and the plan's start and goal written in, noise the
+        result back to level t with one forward step (DDPM-2), and step again, so the segment's
+        free states can settle around the endpoints the LL is given. Returns the last pass's
+        posterior (the one the round guides and steps with)."""
+        d = self.diffusion
+        for _ in range(self.cfg.ll_resample - 1):
+            post = self.ll_step_mean(tau_x, t, tau_g, tau_g_in, g0_hat)
+            noise = torch.randn(tau_x.shape, generator=ctx.rng, device=tau_x.device, dtype=tau_x.dtype)
+            x_prev = d.step(post, H.levels(t, tau_x.shape[0], self.device), mean=post.mean, noise=noise,
+                            condition=ctx.cond_x).x
+            fresh = torch.randn(tau_x.shape, generator=ctx.rng, device=tau_x.device, dtype=tau_x.dtype)
+            tau_x = ctx.cond_x(d.q_step(x_prev, H.levels(t, tau_x.shape[0], self.device), noise=fresh))
+        return self.ll_step_mean(tau_x, t, tau_g, tau_g_in, g0_hat)
 
     def ll_output(self, tau_x: Tensor, tt: Tensor, tau_g: Tensor) -> Tensor:
         """The noisy-pair LL's output for segments tau_x [N, h, 6] at levels tt [N] given the
@@ -238,6 +257,8 @@ class CHDPlanner(H.HierPlanner):
         [T+1, L, 6] (joined segments tau^x_T..tau^x_0) and ``segment_frames`` [T+1, N, h, 6]."""
         s0, sg = self.domain.endpoints(obs, goal_xy, self.device)
         ctx = self.context(s0, sg)
+        if self.cfg.ll_resample > 1:
+            ctx.rng = torch.Generator(device=self.device).manual_seed(int(seed) + 1_000_003)
         z = self.noise(seed)
         self.hl_net(), self.ll_net()           # trace (once) before any worker thread needs them
         sample = self._sample_async if self.cfg.schedule_mode == "async" else self._sample_sync
@@ -281,7 +302,7 @@ class CHDPlanner(H.HierPlanner):
                 def ll_half():
                     # the LL call, then the classifier at (tau^g_t, mu_theta_x), level t: both need
                     # only the round's input, so they run beside the HL call
-                    post = self.ll_step_mean(tau_x, t + 1, g_t, g_up, x0_up)
+                    post = self.ll_step_resampled(tau_x, t + 1, g_t, g_up, x0_up, ctx)
                     if not guided:
                         return post, post.mean, []
                     return (post, *self._coupled_steps(g_t, post.mean, t, ctx, var_x=post.guide_var))
@@ -296,14 +317,14 @@ class CHDPlanner(H.HierPlanner):
                 frames_g.append(tau_g)
                 frames_x.append(tau_x)
             # round T+1, P^x_0: the last LL step given tau^g_0
-            post_x = self.ll_step_mean(tau_x, 1, tau_g, g_prev, tau_g)
+            post_x = self.ll_step_resampled(tau_x, 1, tau_g, g_prev, tau_g, ctx)
             mean_x = post_x.mean
             if self.coupled_active(0) and c.lambda_x:
                 mean_x, dgs = self._coupled_steps(tau_g, mean_x, 0, ctx, var_x=post_x.guide_var)
                 n_cls += len(dgs)
             tau_x = self._finish(tau_g, d.step(post_x, 1, mean=mean_x, noise=z.z_x[1], condition=cond_x).x)
             frames_x.append(tau_x)
-        info = {"rounds": T + 1, "hl_calls": T, "ll_calls": T,
+        info = {"rounds": T + 1, "hl_calls": T, "ll_calls": T * c.ll_resample,
                 "classifier_calls": n_cls + len(ctx.hl_classifier_calls),
                 "schedule_mode": "async", "parallel": c.parallel, "seconds": time.perf_counter() - t0}
         return tau_g, tau_x, info, frames_g, frames_x
@@ -329,7 +350,7 @@ class CHDPlanner(H.HierPlanner):
             g_up = tau_g
             tau_g = d.step(post_g, t, mean=mean_g, noise=z.z_g[t], condition=cond_g).x
             # "hl_x0": the LL step t reads x0_theta_g(tau^g_t); the last one the final tau^g_0
-            post_x = self.ll_step_mean(tau_x, t, tau_g, g_up, tau_g if t == 1 else post_g.x0)
+            post_x = self.ll_step_resampled(tau_x, t, tau_g, g_up, tau_g if t == 1 else post_g.x0, ctx)
             mean_x = post_x.mean
             if self.coupled_active(t - 1) and c.lambda_x:
                 mean_x, dgs = self._coupled_steps(tau_g, mean_x, t - 1, ctx, var_x=post_x.guide_var)
@@ -339,7 +360,7 @@ class CHDPlanner(H.HierPlanner):
                 tau_x = self._finish(tau_g, tau_x)
             frames_g.append(tau_g)
             frames_x.append(tau_x)
-        info = {"rounds": 2 * T, "hl_calls": T, "ll_calls": T,
+        info = {"rounds": 2 * T, "hl_calls": T, "ll_calls": T * c.ll_resample,
                 "classifier_calls": n_cls + len(ctx.hl_classifier_calls),
                 "schedule_mode": "sync", "parallel": "serial", "seconds": time.perf_counter() - t0}
         return tau_g, tau_x, info, frames_g, frames_x

@@ -61,8 +61,10 @@ BHD_GRID = ({"lambda_g": 0.1}, {"lambda_g": 1.0})
 CHD_GRID = ({}, AUTHORS, {"lambda_x": 10.0, "t_max": None})    # {} = the config's defaults
 LLS: Dict[str, dict] = {
     # the paper's noisy-pair LL with classifier-free guidance, and a segment classifier that has also
-    # seen mismatched pairs (chdlite.mechanisms: the faithful rows that came closest to BHD)
-    "faithful": {"model": {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2, "cls_mismatch": 0.5},
+    # seen mismatched pairs, scored with App. D.4's reward (chdlite.mechanisms: the faithful rows that
+    # came closest to BHD)
+    "faithful": {"model": {"ll_subgoal_input": "cond", "ll_cond_dropout": 0.2, "segment_reward": "subgoal",
+                           "cls_goal_input": False, "cls_mismatch": 0.5},
                  "weights": (8.0, 16.0, 32.0)},
     "hl_x0": {"model": {"ll_subgoal_input": "hl_x0"}, "weights": (1.0,)},
 }

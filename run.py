@@ -2,7 +2,7 @@
 """The book's single entry point (standard library only).
 
     python3 run.py setup          create/refresh the virtual environment only
-    python3 run.py lab [ARGS]     ... then start JupyterLab in book/ (ARGS go to `jupyter lab`)
+    python3 run.py lab [ARGS]     ... then start JupyterLab at the repository root, on book/ (ARGS go to `jupyter lab`)
     python3 run.py test [ARGS]    ... then run every notebook (nbmake) and the unit tests
                                   (ARGS go to both pytest runs)
 
@@ -272,21 +272,30 @@ def has_notebooks(folder):
     return False
 
 
-def cmd_lab(args):
-    venv = setup()
-    book = os.path.join(REPO, "book")
-    step("starting JupyterLab in book/ (Ctrl-C twice to stop)")
+def lab_command(venv, args):
+    """(command, working folder) of `run.py lab`: JupyterLab served from the repository root, so
+    that book/ and exercises/ are both reachable, opening on book/ (a default_url given in ARGS
+    wins)."""
     args = list(args)
     if hasattr(os, "geteuid") and os.geteuid() == 0 and "--allow-root" not in args:
         say("running as root (a container?): adding --allow-root")
         args.append("--allow-root")
-    cmd = [venv_python(venv), "-m", "jupyter", "lab"] + args
-    say("$ " + " ".join(cmd) + "   (in book)")
-    say("open a chapter's .md file: it opens as a notebook; saving writes the .md only")
+    if not any(a.startswith("--LabApp.default_url") or a.startswith("--ServerApp.default_url") for a in args):
+        args.append("--LabApp.default_url=/lab/tree/book")
+    return [venv_python(venv), "-m", "jupyter", "lab"] + args, REPO
+
+
+def cmd_lab(args):
+    venv = setup()
+    step("starting JupyterLab at the repository root, on book/ (Ctrl-C twice to stop)")
+    cmd, cwd = lab_command(venv, args)
+    say("$ " + " ".join(cmd) + "   (in the repository root)")
+    say("chapters: book/; exercises: exercises/ (both in the file browser's root); "
+        "open a .md file: it opens as a notebook; saving writes the .md only")
     if os.name == "posix":
-        os.chdir(book)
+        os.chdir(cwd)
         os.execve(cmd[0], cmd, venv_env(venv))
-    return subprocess.call(cmd, cwd=book, env=venv_env(venv))
+    return subprocess.call(cmd, cwd=cwd, env=venv_env(venv))
 
 
 def cmd_test(args):

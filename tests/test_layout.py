@@ -262,3 +262,16 @@ def test_readme_equation_table_points_at_code_that_exists():
             if not any(hasattr(c, name) for c in classes):
                 missing.append(f"{path}: {name}")
     assert not missing, f"the README's equation table names code that does not exist: {missing}"
+
+
+def test_lab_serves_the_repository_root_so_book_and_exercises_are_both_reachable():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("run_py", REPO / "run.py")
+    run_py = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_py)
+    cmd, cwd = run_py.lab_command("/venv", ["--no-browser"])
+    assert Path(cwd).resolve() == REPO.resolve()
+    assert (Path(cwd) / "book").is_dir() and (Path(cwd) / "exercises").is_dir()
+    assert "--LabApp.default_url=/lab/tree/book" in cmd and "--no-browser" in cmd
+    mine, _ = run_py.lab_command("/venv", ["--LabApp.default_url=/lab/tree/exercises"])
+    assert "--LabApp.default_url=/lab/tree/book" not in mine

@@ -53,7 +53,7 @@ import chdlite
 from chdlite import coherence
 from chdlite.envs.maps import get_layout
 from chdlite.evaluation import evaluate
-from chdlite.mechanisms import AUTHORS, VAL_SEED, d4rl_scores
+from chdlite.mechanisms import AUTHORS, VAL_SEED, add_split_arguments, check_seed_split, d4rl_scores, mean_se
 from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
 
 SCHEMA = 1
@@ -146,9 +146,7 @@ def run(mazes: Sequence[str], *, episodes: int = 200, val_episodes: int = 30, se
         overrides: Optional[dict] = None, out: Optional[Path] = None, command: str = "",
         progress: bool = True) -> dict:
     """:func:`run_maze` on every maze, written to ``out`` after each maze."""
-    if val_seed < seed + episodes and seed < val_seed + val_episodes:
-        raise ValueError(f"validation seeds {val_seed}..{val_seed + val_episodes - 1} overlap the test seeds "
-                         f"{seed}..{seed + episodes - 1}: settings must be chosen on episodes the table never uses")
+    check_seed_split(seed, episodes, val_seed, val_episodes)
     unknown = set(lls) - set(LLS)
     if unknown or not lls:
         raise ValueError(f"unknown LLs {sorted(unknown)}; choose among {list(LLS)}")
@@ -172,11 +170,6 @@ def run(mazes: Sequence[str], *, episodes: int = 200, val_episodes: int = 30, se
     return res
 
 
-def _pm(x) -> str:
-    x = np.asarray(x, dtype=np.float64)
-    return f"{x.mean():6.1f} ± {x.std(ddof=1) / np.sqrt(x.size):4.1f}" if x.size > 1 else f"{x.mean():6.1f}"
-
-
 def table(results) -> str:
     """Per maze and LL: each row's success, D4RL (mean ± s.e.), planned path length, share of
     plans crossing a wall, tracked wall contacts and steps to the goal (medians); then the
@@ -195,7 +188,7 @@ def table(results) -> str:
             for name, r in rows.items():
                 c = r["coherence_summary"]
                 med = lambda k: c[k]["median"] if c.get(k) and c[k]["median"] is not None else float("nan")
-                lines.append(f"{name:18s} {100 * np.mean(r['success']):7.0f}% {_pm(r['d4rl']):>14s} "
+                lines.append(f"{name:18s} {100 * np.mean(r['success']):7.0f}% {mean_se(r['d4rl']):>14s} "
                              f"{med('path_length'):6.1f} {100 * c['crosses_wall']['rate']:7.0f}% "
                              f"{med('tracked_wall_contacts'):9.1f} {med('tracked_steps_to_goal'):6.0f}  {r['setting']}")
             for e in m["effects"][ll]:
@@ -210,14 +203,8 @@ def table(results) -> str:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mazes", nargs="+", default=["umaze", "medium"], choices=["umaze", "medium", "large"])
-    ap.add_argument("--episodes", type=int, default=200, help="paired test episodes per row")
-    ap.add_argument("--val-episodes", type=int, default=30, help="validation episodes per grid setting")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--val-seed", type=int, default=VAL_SEED)
-    ap.add_argument("--budget", default="default", choices=["default", "full"])
+    add_split_arguments(ap, episodes=200)
     ap.add_argument("--lls", nargs="+", default=list(LLS), choices=list(LLS))
-    ap.add_argument("--threads", type=int, default=1, help="torch threads for planning")
     ap.add_argument("--out", default=None, help="default: results/isolation-<budget>-<mazes>.json")
     a = ap.parse_args(argv)
     if a.episodes < 2 or a.val_episodes < 1:

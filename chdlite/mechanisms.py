@@ -94,6 +94,13 @@ def d4rl_scores(scores) -> np.ndarray:
     return scores.returns if d is None else d
 
 
+def check_seed_split(seed: int, episodes: int, val_seed: int, val_episodes: int) -> None:
+    """Refuse validation seeds that overlap the test seeds (episode k uses seed + k)."""
+    if val_seed < seed + episodes and seed < val_seed + val_episodes:
+        raise ValueError(f"validation seeds {val_seed}..{val_seed + val_episodes - 1} overlap the test seeds "
+                         f"{seed}..{seed + episodes - 1}: settings must be chosen on episodes the table never uses")
+
+
 def run_row(row: Row, maze: str, *, episodes: int, val_episodes: int, seed: int = 0, val_seed: int = VAL_SEED,
             budget: str = "default", overrides: Optional[dict] = None, progress: bool = False) -> dict:
     """Train (or load) the row's models on ``maze``, choose its setting on ``val_episodes``
@@ -128,9 +135,7 @@ def run(mazes: Sequence[str], *, episodes: int = 100, val_episodes: int = 30, se
         overrides: Optional[dict] = None, out: Optional[Path] = None, command: str = "",
         progress: bool = True) -> dict:
     """Every row (or those named in ``rows``) on every maze; written to ``out`` after each row."""
-    if val_seed < seed + episodes and seed < val_seed + val_episodes:
-        raise ValueError(f"validation seeds {val_seed}..{val_seed + val_episodes - 1} overlap the test seeds "
-                         f"{seed}..{seed + episodes - 1}: settings must be chosen on episodes the table never uses")
+    check_seed_split(seed, episodes, val_seed, val_episodes)
     chosen_rows = [r for r in ROWS if rows is None or r.name in rows]
     unknown = set(rows or ()) - {r.name for r in ROWS}
     if unknown:
@@ -163,7 +168,8 @@ def run(mazes: Sequence[str], *, episodes: int = 100, val_episodes: int = 30, se
     return res
 
 
-def _pm(x) -> str:
+def mean_se(x) -> str:
+    """"mean ± s.e." of a sample (the mean alone for one value)."""
     x = np.asarray(x, dtype=np.float64)
     return f"{x.mean():6.1f} ± {x.std(ddof=1) / np.sqrt(x.size):4.1f}" if x.size > 1 else f"{x.mean():6.1f}"
 
@@ -189,24 +195,30 @@ def table(results) -> str:
             p = paired.get((maze, r["name"]))
             diff = f"{p['mean']:+6.1f} ± {p['se']:4.1f}" if p and p["se"] is not None else ""
             lines.append(f"{r['name']:48s} {'yes' if r['faithful'] else 'no':>8s} "
-                         f"{100 * np.mean(r['success']):7.0f}% {_pm(r['d4rl']):>14s} {med('junction_gap'):9.2f} "
+                         f"{100 * np.mean(r['success']):7.0f}% {mean_se(r['d4rl']):>14s} {med('junction_gap'):9.2f} "
                          f"{med('largest_jump'):6.2f} {100 * c['crosses_wall']['rate']:7.0f}% {diff:>16s}  "
                          f"{r['chosen']}")
     return "\n".join(lines)
+
+
+def add_split_arguments(ap: argparse.ArgumentParser, episodes: int) -> None:
+    """The options every validation/test comparison takes: mazes, test and validation episodes
+    and their first seeds, budget, planning threads."""
+    ap.add_argument("--mazes", nargs="+", default=["umaze", "medium"], choices=["umaze", "medium", "large"])
+    ap.add_argument("--episodes", type=int, default=episodes, help="paired test episodes per row")
+    ap.add_argument("--val-episodes", type=int, default=30, help="validation episodes per grid setting")
+    ap.add_argument("--seed", type=int, default=0, help="test episode k uses seed + k")
+    ap.add_argument("--val-seed", type=int, default=VAL_SEED, help="validation episode k uses val_seed + k")
+    ap.add_argument("--budget", default="default", choices=["default", "full"])
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for planning")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     import sys
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--mazes", nargs="+", default=["umaze", "medium"], choices=["umaze", "medium", "large"])
-    ap.add_argument("--episodes", type=int, default=100, help="test episodes per row (paired across rows)")
-    ap.add_argument("--val-episodes", type=int, default=30, help="validation episodes per grid setting")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--val-seed", type=int, default=VAL_SEED)
-    ap.add_argument("--budget", default="default", choices=["default", "full"])
+    add_split_arguments(ap, episodes=100)
     ap.add_argument("--rows", nargs="+", default=None, help="row names (default: all)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads for planning")
     ap.add_argument("--out", default=None, help="default: results/mechanisms-<budget>[-<mazes>].json")
     a = ap.parse_args(argv)
     if a.episodes < 2 or a.val_episodes < 1:

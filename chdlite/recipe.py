@@ -33,6 +33,7 @@ CANDIDATES = (
     ("3x steps", {"train_steps": 4500}),
     ("3x steps, HL batch 256", {"train_steps": 4500, "batch_size": 256}),
     ("3x steps, HL batch 256, HL width 64", {"train_steps": 4500, "batch_size": 256, "hl_dim": 64}),
+    ("6x steps, HL batch 256", {"train_steps": 9000, "batch_size": 256}),
 )
 
 

@@ -1,0 +1,22 @@
+"""The recipe search (chdlite.recipe) on a tiny candidate: validation seeds only, costs recorded."""
+import json
+
+import numpy as np
+
+from chdlite import recipe
+from chdlite.mechanisms import VAL_SEED
+
+TINY = dict(train_steps=6, cls_train_steps=6, n_diffusion_steps=4, n_subgoals=3, h=8, hl_dim=8,
+            hl_dim_mults=(1, 2), ll_dim=8, ll_dim_mults=(1, 2), cls_hidden=16, batch_size=4, ll_batch_size=4,
+            cls_batch_size=4, data=dict(n_steps=3000), snapshot_every=0)
+
+
+def test_recipe_records_validation_scores_and_training_costs(isolated_cache, tmp_path):
+    out = tmp_path / "recipe.json"
+    res = recipe.run("umaze", (("tiny", TINY),), val_episodes=2, out=out)
+    (c,) = res["candidates"]
+    assert res["val_seed"] == VAL_SEED and len(c["success"]) == 2 and len(c["d4rl"]) == 2
+    assert set(c["train_seconds"]) >= {"hl", "ll"} and all(v >= 0 for v in c["train_seconds"].values())
+    assert 0.0 <= c["subgoal_in_wall_rate"] <= 1.0 and np.isfinite(c["states_in_walls"])
+    assert json.loads(out.read_text())["candidates"][0]["name"] == "tiny"
+    assert "tiny" in recipe.table(out)

@@ -223,6 +223,8 @@ class HierConfig:
     segment and trajectory classifiers) and ``cls_hidden`` (MLPValue of the HL classifier);
     ``batch_size`` (HL windows per step), ``ll_batch_size`` (segments per LL step),
     ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
+    ``hl_lr`` / ``hl_train_steps`` (the HL's own learning rate and steps where they differ from
+    ``lr`` / ``train_steps``: the Large maze's HL needs more than its LL, ``chdlite.recipe``),
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
     ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts; the
     paper's appendices disagree. ``"goal"``, the default: a segment's steps before the plan's
@@ -269,6 +271,8 @@ class HierConfig:
     lr: float = _model(2e-4)
     lr_warmup: int = _model(0, key=(HL, LL))
     train_steps: int = _model(3000, key=(HL, LL))
+    hl_lr: Optional[float] = _model(None, key=(HL,), derived=True)        # None: ``lr``
+    hl_train_steps: Optional[int] = _model(None, key=(HL,), derived=True)  # None: ``train_steps``
     cls_train_steps: int = _model(2000, key=(CLS,), as_="train_steps")
     snapshot_every: int = _model(0, key=(HL, LL))      # keep HL / LL EMA snapshots (learning curves)
     ema_decay: float = _model(0.995)
@@ -313,6 +317,11 @@ class HierConfig:
             raise ValueError(f"need n_subgoals >= 2 and h >= 2, got {self.n_subgoals} and {self.h}")
         if self.segment_reward not in SEGMENT_REWARDS:
             raise ValueError(f"segment_reward must be one of {SEGMENT_REWARDS}, got {self.segment_reward!r}")
+        if self.hl_lr is not None and not (math.isfinite(self.hl_lr) and self.hl_lr > 0):
+            raise ValueError(f"hl_lr must be a positive finite learning rate or None, got {self.hl_lr!r}")
+        if self.hl_train_steps is not None and (isinstance(self.hl_train_steps, bool) or
+                                                not isinstance(self.hl_train_steps, int) or self.hl_train_steps < 1):
+            raise ValueError(f"hl_train_steps must be a positive integer or None, got {self.hl_train_steps!r}")
         if not 0.0 <= self.cls_mismatch < 1.0:
             raise ValueError(f"cls_mismatch must be in [0, 1), got {self.cls_mismatch}")
         if self.cls_mismatch > 0 and self.segment_reward != "subgoal":
@@ -347,6 +356,12 @@ class HierConfig:
         return (self.n_subgoals - 1) * (self.h - 1) + 1
 
     @property
+    def hl_optimisation(self) -> Tuple[float, int]:
+        """(learning rate, optimizer steps) of the HL's training."""
+        return (self.lr if self.hl_lr is None else self.hl_lr,
+                self.train_steps if self.hl_train_steps is None else self.hl_train_steps)
+
+    @property
     def ll_input(self) -> str:
         """What the trained LL reads: ``"inpaint"`` (BHD's LL, also CHD's ``"hl_x0"``: the clean
         pair inpainted in training), ``"cond"`` or ``"cond+inpaint"`` (CHD's noisy pair)."""
@@ -363,6 +378,10 @@ class HierConfig:
         """The key entries computed from the ``derived`` fields (and the classifier ``mode``)."""
         if component == LL:
             return {"ll_input": self.ll_input, "cond_vector": self.ll_cond_vector}
+        if component == HL:
+            # replace the shared entries, so hl_lr == lr names the same model as hl_lr None
+            lr, steps = self.hl_optimisation
+            return {"lr": lr, "train_steps": steps}
         if component == CLS:
             # the HL classifier always regresses the window's return (steps before the goal)
             out = {"mode": mode, "goal_input": bool(self.cls_goal_input) and mode == "segment"}

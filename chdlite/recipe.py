@@ -34,6 +34,13 @@ CANDIDATES = (
     ("3x steps, HL batch 256", {"train_steps": 4500, "batch_size": 256}),
     ("3x steps, HL batch 256, HL width 64", {"train_steps": 4500, "batch_size": 256, "hl_dim": 64}),
     ("6x steps, HL batch 256", {"train_steps": 9000, "batch_size": 256}),
+    # the LL alone is not the bottleneck: between the expert's own subgoals the registered LL
+    # reaches the goal on the validation episodes, so the rest change only the HL's training
+    ("HL: lr 3e-3, batch 256, 5000 steps", {"batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 5000}),
+    ("HL: width 64, lr 3e-3, batch 256, 3000 steps",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 3000}),
+    ("HL: width 64, lr 3e-3, batch 256, 6000 steps",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 6000}),
 )
 
 

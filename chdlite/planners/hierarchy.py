@@ -96,7 +96,8 @@ def _train_hl(cfg: HierConfig, progress: bool) -> dict:
         cond = subgoal_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals)
         return {"loss_g": d.training_loss(hl, g0, generator=g, condition=cond)}
 
-    res = fit({"hl": hl}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
+    lr, steps = cfg.hl_optimisation
+    res = fit({"hl": hl}, loss_fn, steps=steps, lr=lr, generator=gen, ema_decay=cfg.ema_decay,
               desc=f"train {cfg.name} HL", progress=progress, lr_warmup=cfg.lr_warmup,
               snapshot_every=cfg.snapshot_every)
     return res.checkpoint_parts(hd.normalizer)

@@ -149,14 +149,17 @@ class GaussianDiffusion:
 
     # -- helpers ---------------------------------------------------------------------------
     def _t(self, t: Union[int, Tensor], x: Tensor) -> Tensor:
-        if isinstance(t, int):
-            t = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
+        if isinstance(t, int) and not isinstance(t, bool):
+            # checked in Python: the samplers' common case, called several times per step
+            if not 0 <= t <= self.T:
+                raise ValueError(f"t must lie in 0..{self.T}, got {t}")
+            return torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
         t = torch.as_tensor(t)
-        if t.dtype.is_floating_point:
+        if t.dtype.is_floating_point or t.dtype == torch.bool:
             raise TypeError("t must hold integers 0..T")
         if t.shape != (x.shape[0],):
             raise ValueError(f"t must have shape [B]=[{x.shape[0]}], got {tuple(t.shape)}")
-        if bool((t < 0).any()) or bool((t > self.T).any()):
+        if not bool(((t >= 0) & (t <= self.T)).all()):
             raise ValueError(f"t must lie in 0..{self.T}, got values {t.min().item()}..{t.max().item()}")
         return t.long()
 

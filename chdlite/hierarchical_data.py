@@ -67,6 +67,21 @@ def segment_endpoint_condition(tau_g: Tensor, h: int) -> Inpaint:
     return cond.to(tau_g.device)
 
 
+def with_segment_endpoints(tau_x: Tensor, tau_g: Tensor) -> Tensor:
+    """``segment_endpoint_condition(tau_g, h)(tau_x)`` without building the condition: tau_x
+    [B * N, h, 6] with segment i's first state set to g_i and its last to g_{i+1} (tau_g [B, K, 4]).
+    The same values (a copy, then two slice writes); CHD's rounds call it, where building and
+    checking a fresh mask every round would cost more than the write."""
+    pairs = subgoal_pairs(tau_g).to(tau_x.dtype)
+    if pairs.shape[0] != tau_x.shape[0]:
+        raise ValueError(f"{tau_g.shape[0]} plan(s) of {tau_g.shape[1]} subgoals give {pairs.shape[0]} segments, "
+                         f"but tau_x holds {tau_x.shape[0]}")
+    out = tau_x.clone()
+    out[:, 0, :STATE_DIM] = pairs[:, :STATE_DIM]
+    out[:, -1, :STATE_DIM] = pairs[:, STATE_DIM:]
+    return out
+
+
 def plan_endpoint_condition(start: Tensor, goal: Tensor, n_segments: int, h: int) -> Inpaint:
     """Only the plan's known start (segment 1, index 0) and goal (segment N, index h - 1).
 

@@ -6,7 +6,9 @@ Each candidate of :data:`CANDIDATES` replaces model fields of the registered ``b
 config; the command trains it (or loads it from the cache), evaluates it on validation episodes
 (seeds from ``chdlite.mechanisms.VAL_SEED``, never the test seeds of the tables), and records
 success, D4RL score, the coherence of its plans (share of plans with an inner subgoal inside a
-wall, states inside walls) and the CPU seconds each component took to train. It writes
+wall, states inside walls) and the seconds each component took to train (one thread). A row
+"LL between expert subgoals" (:class:`ExpertSubgoals`) gives the first candidate's LL the
+expert's own subgoals instead of the HL's, which says whether the HL or the LL limits it. It writes
 ``results/recipe-<budget>-<maze>.json``; :func:`table` prints it.
 """
 from __future__ import annotations
@@ -24,7 +26,8 @@ import torch
 import chdlite
 from chdlite import coherence
 from chdlite.envs.maps import get_layout
-from chdlite.evaluation import evaluate
+from chdlite import data as data_lib
+from chdlite.evaluation import ExpertPlanner, evaluate
 from chdlite.mechanisms import VAL_SEED, d4rl_scores
 from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
 
@@ -34,8 +37,8 @@ CANDIDATES = (
     ("3x steps, HL batch 256", {"train_steps": 4500, "batch_size": 256}),
     ("3x steps, HL batch 256, HL width 64", {"train_steps": 4500, "batch_size": 256, "hl_dim": 64}),
     ("6x steps, HL batch 256", {"train_steps": 9000, "batch_size": 256}),
-    # the LL alone is not the bottleneck: between the expert's own subgoals the registered LL
-    # reaches the goal on the validation episodes, so the rest change only the HL's training
+    # these change only the HL's training: the "expert subgoals" row of the results file
+    # (:class:`ExpertSubgoals`) shows whether the registered LL alone can reach the goal
     ("HL: lr 3e-3, batch 256, 5000 steps", {"batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 5000}),
     ("HL: width 64, lr 3e-3, batch 256, 3000 steps",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 3000}),
@@ -44,28 +47,55 @@ CANDIDATES = (
 )
 
 
+class ExpertSubgoals:
+    """A planner that replaces BHD's HL by the expert: its subgoals are the states of the
+    waypoint expert's own rollout (``evaluation.ExpertPlanner``, seeded like the plan) at the
+    HL's indices (``data.subgoal_indices``), the first set to the start and the last to the goal
+    with zero velocity, and BHD's LL fills the segments between them. What the LL can do when
+    the HL is right."""
+
+    def __init__(self, bhd_planner):
+        cfg = bhd_planner.cfg
+        self.bhd = bhd_planner
+        self.expert = ExpertPlanner(get_layout(cfg.data.maze), horizon=cfg.plan_length)
+        self.index = data_lib.subgoal_indices(cfg.n_subgoals, cfg.h)
+
+    def plan(self, obs, goal_xy, seed: int = 0):
+        states = self.expert.plan(obs, goal_xy, seed).states
+        sub = states[self.index].copy()
+        sub[0] = obs
+        sub[-1] = [goal_xy[0], goal_xy[1], 0.0, 0.0]
+        return self.bhd.plan(obs, goal_xy, seed=seed, subgoals=sub)
+
+
 def train_seconds(planner) -> dict:
     """CPU seconds each trained component of a hierarchical planner took, from its checkpoints."""
     return {k: float(v["extra"]["train_seconds"]) for k, v in planner.payloads.items() if v is not None}
 
 
 def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: int = VAL_SEED,
-        budget: str = "default", out: Optional[Path] = None, command: str = "", progress: bool = False) -> dict:
+        budget: str = "default", out: Optional[Path] = None, command: str = "", progress: bool = False,
+        expert_row: bool = True) -> dict:
     layout = get_layout(maze)
     commit, dirty = git_state()
     res = {"maze": maze, "budget": budget, "commit": commit, "dirty": dirty, "machine": machine_info(),
            "val_seed": val_seed, "val_episodes": val_episodes, "command": command, "candidates": []}
-    for name, model in candidates:
+    rows = [(name, model, False) for name, model in candidates]
+    if expert_row:           # the first candidate's LL between the expert's subgoals
+        rows.insert(1, (f"{candidates[0][0]}: LL between expert subgoals", candidates[0][1], True))
+    for name, model, expert in rows:
         cfg = chdlite.configs.get(f"bhd-{maze}", budget, **model)
         t0 = time.perf_counter()
         planner = chdlite.train(cfg, progress=progress)
         load_s = time.perf_counter() - t0
-        s = evaluate(planner, cfg.env_id, episodes=val_episodes, seed=val_seed, reference=False, progress=progress)
+        s = evaluate(ExpertSubgoals(planner) if expert else planner, cfg.env_id, episodes=val_episodes,
+                     seed=val_seed, reference=False, progress=progress)
         coh = coherence.scores_coherence(s, layout)
         summ = coherence.summarise(coh)
         res["candidates"].append({
-            "name": name, "model": model, "success": s.success, "d4rl": d4rl_scores(s),
-            "train_seconds": train_seconds(planner), "load_seconds": load_s,
+            "name": name, "model": model, "expert_subgoals": expert, "success": s.success, "d4rl": d4rl_scores(s),
+            "train_seconds": {"ll": train_seconds(planner)["ll"]} if expert else train_seconds(planner),
+            "load_seconds": load_s,
             "subgoal_in_wall_rate": float(np.mean([(r["subgoals_in_walls"] or 0) > 0 for r in coh])),
             "states_in_walls": summ["states_in_walls"]["mean"], "crosses_wall": summ["crosses_wall"]["rate"]})
         if out is not None:

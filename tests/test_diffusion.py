@@ -142,3 +142,15 @@ def test_to_moves_the_schedule_and_keeps_values():
     before = d.betas.clone()
     assert d.to("cpu") is d and d.betas.device.type == "cpu"
     assert torch.equal(d.betas, before)
+
+
+def test_step_index_is_checked_as_int_and_as_tensor():
+    d = GaussianDiffusion(8, predict="x0")
+    x = torch.zeros(3, 4, 2)
+    assert torch.equal(d._t(5, x), torch.full((3,), 5, dtype=torch.long))
+    for bad in (9, -1, torch.tensor([1, 2, 9])):
+        with pytest.raises(ValueError, match="0..8"):
+            d._t(bad, x)
+    for bad in (True, torch.tensor([1.0, 2.0, 3.0]), torch.tensor([True, False, True])):
+        with pytest.raises(TypeError, match="integers"):
+            d._t(bad, x)

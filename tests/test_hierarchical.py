@@ -513,3 +513,14 @@ def test_subgoal_segment_reward_counts_steps_to_the_own_subgoal(cache):
     np.testing.assert_array_equal(hd.rewards(s), data_lib.subgoal_segment_rewards(raw, hd.K, hd.h))
     with pytest.raises(ValueError, match="segment_reward"):
         chdlite.configs.get("chd-umaze", segment_reward="steps")
+
+
+def test_with_segment_endpoints_writes_what_the_inpainting_condition_writes():
+    g = torch.randn(2, 5, 4, generator=torch.Generator().manual_seed(0))
+    x = torch.randn(8, 32, 6, generator=torch.Generator().manual_seed(1))
+    fast = hierarchical_data.with_segment_endpoints(x, g)
+    assert torch.equal(fast, hierarchical_data.segment_endpoint_condition(g, 32)(x))
+    assert torch.equal(fast[3, 0, :4], g[0, 3]) and torch.equal(fast[3, -1, :4], g[0, 4])
+    assert torch.equal(fast[:, 1:-1], x[:, 1:-1]) and not torch.equal(x, fast)     # x itself untouched
+    with pytest.raises(ValueError, match="segments"):
+        hierarchical_data.with_segment_endpoints(x[:7], g)

@@ -27,6 +27,9 @@ def _other_value(cfg, name):
                "intra_op_threads": 1 if v is None else None, "segment_reward": "subgoal" if v == "goal" else "goal"}
     if name == "data":
         return dataclasses.replace(v, seed=v.seed + 1)
+    if name in ("hl_lr", "hl_train_steps"):           # None means "the shared value"
+        shared = cfg.lr if name == "hl_lr" else cfg.train_steps
+        return None if v is not None else shared * 3
     if name in special:
         return special[name]
     if isinstance(v, bool):
@@ -80,6 +83,19 @@ def test_each_model_field_changes_a_key_and_each_sampling_field_none(kind):
             continue
         other = dataclasses.replace(base, **{name: _other_value(base, name)})
         assert _keys(other)["hl"] == before["hl"] and _keys(other)["ll"] == before["ll"], name
+
+
+def test_hl_lr_and_steps_replace_the_shared_ones_in_the_hl_key_only():
+    cfg = configs.get("bhd-umaze")
+    same = dataclasses.replace(cfg, hl_lr=cfg.lr, hl_train_steps=cfg.train_steps)
+    assert same.key("hl") == cfg.key("hl")          # the same HL training: the same cached model
+    own = dataclasses.replace(cfg, hl_lr=3e-3, hl_train_steps=5000)
+    assert own.hl_optimisation == (3e-3, 5000) and cfg.hl_optimisation == (cfg.lr, cfg.train_steps)
+    assert own.key("hl")["lr"] == 3e-3 and own.key("hl")["train_steps"] == 5000
+    assert own.key("ll") == cfg.key("ll") and own.key("classifier") == cfg.key("classifier")
+    for bad in ({"hl_lr": 0.0}, {"hl_lr": float("nan")}, {"hl_train_steps": 0}, {"hl_train_steps": 2.5}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            dataclasses.replace(cfg, **bad)
 
 
 def test_ll_endpoint_cond_enters_the_inpainting_lls_key():

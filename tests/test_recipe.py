@@ -11,7 +11,10 @@ from chdlite.mechanisms import VAL_SEED
 def test_recipe_records_validation_scores_and_training_costs(isolated_cache, tmp_path):
     out = tmp_path / "recipe.json"
     res = recipe.run("umaze", (("tiny", TINY),), val_episodes=2, out=out)
-    (c,) = res["candidates"]
+    c, expert = res["candidates"]
+    # the expert row: the same LL between subgoals from the expert's rollout, which never enter a wall
+    assert expert["expert_subgoals"] and not c["expert_subgoals"] and set(expert["train_seconds"]) == {"ll"}
+    assert expert["subgoal_in_wall_rate"] == 0.0 and len(expert["success"]) == 2
     assert res["val_seed"] == VAL_SEED and len(c["success"]) == 2 and len(c["d4rl"]) == 2
     assert set(c["train_seconds"]) >= {"hl", "ll"} and all(v >= 0 for v in c["train_seconds"].values())
     assert 0.0 <= c["subgoal_in_wall_rate"] <= 1.0 and np.isfinite(c["states_in_walls"])

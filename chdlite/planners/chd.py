@@ -54,7 +54,7 @@ from chdlite.concurrency import Concurrent
 from chdlite.configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion, Posterior
 from chdlite.guidance import Inpaint, ValueGuide, in_guidance_window
-from chdlite.hierarchical_data import segment_endpoint_condition
+from chdlite.hierarchical_data import with_segment_endpoints
 from chdlite.planners import hierarchy as H
 from chdlite.planners.base import Plan
 
@@ -133,15 +133,14 @@ class CHDPlanner(H.HierPlanner):
         if mode == "cond":
             return d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
         if mode == "hl_x0":
-            fix = segment_endpoint_condition(g0_hat, self.cfg.h)
-            tau_x = fix(tau_x)
+            tau_x = with_segment_endpoints(tau_x, g0_hat)
             post = d.p_mean_variance(self.ll_net()(tau_x, tt, *self.ll_cond(g0_hat)), tau_x, tt)
-            post.mean = fix(post.mean)
+            post.mean = with_segment_endpoints(post.mean, g0_hat)
             return post
-        tau_x = segment_endpoint_condition(tau_g_in, self.cfg.h)(tau_x)
+        tau_x = with_segment_endpoints(tau_x, tau_g_in)
         post = d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
         # the endpoint outputs carry no loss; the classifier reads the mean with the pair in place
-        post.mean = segment_endpoint_condition(tau_g, self.cfg.h)(post.mean)
+        post.mean = with_segment_endpoints(post.mean, tau_g)
         return post
 
     def ll_step_resampled(self, tau_x: Tensor, t: int, tau_g: Tensor, tau_g_in: Optional[Tensor],
@@ -179,7 +178,7 @@ class CHDPlanner(H.HierPlanner):
         """tau^x_0; with ``"cond+inpaint"`` / ``"hl_x0"`` its endpoints are set to the subgoals tau^g_0,
         the values that condition the last LL step (so the segments join exactly, as in BHD)."""
         if self.cfg.ll_subgoal_input in ("cond+inpaint", "hl_x0"):
-            return segment_endpoint_condition(tau_g, self.cfg.h)(tau_x)
+            return with_segment_endpoints(tau_x, tau_g)
         return tau_x
 
     # -- the coupled classifier -----------------------------------------------------------------

@@ -36,7 +36,7 @@ CANDIDATES = (
     ("3x steps", {"train_steps": 4500}),
     ("3x steps, HL batch 256", {"train_steps": 4500, "batch_size": 256}),
     ("3x steps, HL batch 256, HL width 64", {"train_steps": 4500, "batch_size": 256, "hl_dim": 64}),
-    ("6x steps, HL batch 256", {"train_steps": 9000, "batch_size": 256}),
+    ("HL: batch 256, 9000 steps", {"batch_size": 256, "hl_train_steps": 9000}),
     # these change only the HL's training: the "expert subgoals" row of the results file
     # (:class:`ExpertSubgoals`) shows whether the registered LL alone can reach the goal
     ("HL: lr 3e-3, batch 256, 5000 steps", {"batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 5000}),

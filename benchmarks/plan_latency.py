@@ -51,16 +51,13 @@ def report(res: dict) -> None:
     print(f"CHD sync / async threads (guided)        {s['chd_sync'] / s['chd']:.3f}")
     print(f"ideal-overlap floor of CHD/BHD for these networks (T+1) max(HL, LL) / (T (HL + LL)) = "
           f"{res['floor']:.3f}  (HL/LL cost {hl_c / ll_c:.2f}; 0.516 needs HL = LL)")
-    f, fc = res["floors"], res["floors_in_context"]
-    print("\n# one async round in context (HL and LL side by side, chdlite.latency.round_costs):")
-    for k, v in res["round_costs"].items():
-        print(f"  {k:28s} {1e3 * v:7.2f} ms")
-    print("\n# measured async ratio beside the ideal-overlap floors of the same run's call costs "
-          "(chdlite.latency.ideal_seconds): isolated calls, and rounds measured in context")
-    for label, measured, floor, floor_c in (("unguided", s["chd0"] / s["bhd0"], f["unguided"], fc["unguided"]),
-                                            ("guided", s["chd"] / s["bhd"], f["guided"], fc["guided"])):
-        print(f"CHD/BHD {label:9s} measured {measured:.3f}   floor (isolated) {floor:.3f}   "
-              f"floor (in context) {floor_c:.3f}   above it by {measured - floor_c:+.3f}")
+    f, ov = res["floors"], res["overheads"]
+    print("\n# measured async ratio beside its ideal-overlap floor from the same run's call costs "
+          "(chdlite.latency.ideal_seconds), and what each plan spends above its own ideal path")
+    for label, a, b in (("unguided", "chd0", "bhd0"), ("guided", "chd", "bhd")):
+        m = s[a] / s[b]
+        print(f"CHD/BHD {label:9s} measured {m:.3f}   floor {f[label]:.3f}   measured - floor {m - f[label]:+.3f}   "
+              f"above ideal: CHD {1e3 * ov[label]['chd']:.1f} ms, BHD {1e3 * ov[label]['bhd']:.1f} ms")
     seg, hlc = res["costs"]["segment classifier grad"], res["costs"]["HL classifier grad"]
     if seg > max(hl_c, ll_c) / 2:
         print(f"# the segment classifier's gradient ({1e3 * seg:.2f} ms) is a large part of a guided round: a "

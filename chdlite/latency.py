@@ -119,38 +119,6 @@ def component_costs(planner_chd, planner_bhd):
     return out
 
 
-def round_costs(planner_chd, n: int = 50) -> dict:
-    """Median seconds of one async round *as it runs*: the HL call and the LL call side by side
-    in a :class:`Concurrent` of the planner's parallel mode and thread settings (in a session,
-    as a plan holds one), unguided (the LL call alone) and guided (the LL call followed by
-    ``n_guide_steps`` coupled-classifier gradients, in the LL's thread as the planner does).
-    Two calls that share the cores each run slower than alone, so these in-context costs, not
-    the isolated ones of :func:`component_costs`, give the floor a measured plan can reach."""
-    c = planner_chd.cfg
-    dev = planner_chd.device
-    tau_g = torch.randn(1, c.n_subgoals, 4, device=dev)
-    tau_x = torch.randn(c.n_segments, c.h, 6, device=dev)
-    ctx = planner_chd.context(tau_g[:, 0], tau_g[:, -1])
-    hl, ll = planner_chd.hl_net(), planner_chd.ll_net()
-    t1, tN = levels(5, 1, dev), levels(5, c.n_segments, dev)
-    cond = planner_chd.ll_cond(tau_g)
-    conc = Concurrent(c.parallel, dev, c.intra_op_threads)
-
-    def guided_ll():
-        out = ll(tau_x, tN, *cond)
-        for _ in range(c.n_guide_steps):
-            planner_chd.coupled_gradients(tau_g, tau_x, 5, ctx)
-        return out
-
-    try:
-        with conc.session():
-            out = {"round (unguided)": _median_call(lambda: conc(lambda: hl(tau_g, t1), lambda: ll(tau_x, tN, *cond)), n),
-                   "round (guided)": _median_call(lambda: conc(lambda: hl(tau_g, t1), guided_ll), n)}
-    finally:
-        conc.close()
-    return out
-
-
 def hl_call_cost(cfg, n: int = 50) -> float:
     """Median seconds of one traced HL call of an (untrained) HL network of ``cfg``, [1, K, 4]."""
     net = build_hl(cfg).eval()
@@ -192,22 +160,15 @@ def ideal_seconds(cfg, costs: dict, guided: bool) -> dict:
     the LL call followed by the coupled classifier's gradients (those need only the round's input
     and the LL's output, so a guided round costs max(c_HL, c_LL + n c_cls)), and a last LL round
     (plus its gradients where level 0 is guided). Everything else a plan does (noise,
-    inpainting, Python) is left out, so a measured latency lies above its ideal.
-
-    With ``costs["round (unguided)"]`` and ``costs["round (guided)"]`` (:func:`round_costs`) the
-    T-1 overlapped rounds cost what a round measured in context costs instead of the max of
-    isolated calls: the *in-context* floor."""
+    inpainting, Python, and two calls slowing each other down when they share the cores) is
+    left out, so a measured latency lies above its ideal: :func:`overheads` says by how much."""
     T, n = cfg.n_diffusion_steps, cfg.n_guide_steps
     c_g, c_x = costs["HL call"], costs["LL call (CHD)"]
     c_xb = costs.get("LL call (BHD)", c_x)
     c_cls, c_hl_cls = costs["segment classifier grad"], costs["HL classifier grad"]
     window = lambda t: guided and n > 0 and bool(in_guidance_window(t, cfg.t_stopgrad, cfg.t_max))
     bhd = sum(c_g + (n * c_hl_cls if window(t) and cfg.lambda_g else 0.0) for t in range(T, 0, -1)) + T * c_xb
-    if "round (unguided)" in costs:
-        r0, r1 = costs["round (unguided)"], costs["round (guided)"]
-        overlapped = lambda t: r1 if window(t) else r0
-    else:
-        overlapped = lambda t: max(c_g, c_x + (n * c_cls if window(t) else 0.0))
+    overlapped = lambda t: max(c_g, c_x + (n * c_cls if window(t) else 0.0))
     chd = c_g + sum(overlapped(t) for t in range(T - 1, 0, -1))
     chd += c_x + (n * c_cls if window(0) and cfg.lambda_x else 0.0)
     return {"bhd": bhd, "chd": chd}
@@ -238,9 +199,9 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     need "bhd" and "chd") on one far start of ``maze``; returns a dict with
     ``rows`` [(name, key, seconds, rounds, classifier_calls)], ``seconds`` {key: s},
     ``costs`` (one call of each network), ``floor`` (the ideal-overlap CHD/BHD ratio of two
-    equal-length chains, (T+1) max(c_HL, c_LL) / (T (c_HL + c_LL))) and ``floors`` (the exact
-    ideal ratios, unguided and guided, of :func:`floors`), ``round_costs`` (:func:`round_costs`)
-    and ``floors_in_context`` (the same ratios with the rounds' in-context costs)."""
+    equal-length chains, (T+1) max(c_HL, c_LL) / (T (c_HL + c_LL))), ``floors`` (the exact
+    ideal ratios, unguided and guided, of :func:`floors`) and ``overheads`` (each planner's
+    measured seconds above its own ideal, :func:`overheads`)."""
     if plans < 1:
         raise ValueError(f"plans must be >= 1, got {plans}")
     cfg_flat, cfg_bhd, cfg_chd = configs_for(maze, T, budget, **hier_overrides)
@@ -268,15 +229,14 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     timed = time_rows(rows, obs, goal, plans, warmup)
     by_key = {key: planner for _, planner, key in rows}
     costs = component_costs(by_key["chd"], by_key["bhd"])
-    rounds = round_costs(by_key["chd"])
     hl_c, ll_c = costs["HL call"], costs["LL call (CHD)"]
     return {"maze": maze, "T": T, "plans": plans, "configs": {"flat": cfg_flat, "bhd": cfg_bhd, "chd": cfg_chd},
             "rows": [(name, key, timed[key][0], timed[key][1].get("rounds", T), timed[key][1].get("classifier_calls", 0))
                      for name, _, key in rows],
             "seconds": {key: sec for key, (sec, _) in timed.items()}, "costs": costs,
             "floor": (T + 1) * max(hl_c, ll_c) / (T * (hl_c + ll_c)), "threads": torch.get_num_threads(),
-            "floors": floors(cfg_chd, costs), "round_costs": rounds,
-            "floors_in_context": floors(cfg_chd, {**costs, **rounds})}
+            "floors": floors(cfg_chd, costs),
+            "overheads": overheads(cfg_chd, costs, {key: sec for key, (sec, _) in timed.items()})}
 
 
 def floors(cfg_chd, costs: dict) -> dict:
@@ -287,4 +247,18 @@ def floors(cfg_chd, costs: dict) -> dict:
     for name, guided in (("unguided", False), ("guided", True)):
         ideal = ideal_seconds(cfg_chd, costs, guided)
         out[name] = ideal["chd"] / ideal["bhd"]
+    return out
+
+
+def overheads(cfg_chd, costs: dict, seconds: dict) -> dict:
+    """Seconds each planner's measured plan spends above its own ideal critical path
+    (:func:`ideal_seconds`), unguided (keys ``chd0``, ``bhd0``) and guided (``chd``, ``bhd``):
+    {"unguided": {"chd": s, "bhd": s}, "guided": {...}}. The measured CHD/BHD ratio sits above
+    its floor when CHD's share of overhead is larger than BHD's, and below it when BHD's is."""
+    out = {}
+    for name, guided, keys in (("unguided", False, ("chd0", "bhd0")), ("guided", True, ("chd", "bhd"))):
+        if not set(keys) <= set(seconds):
+            continue
+        ideal = ideal_seconds(cfg_chd, costs, guided)
+        out[name] = {"chd": seconds[keys[0]] - ideal["chd"], "bhd": seconds[keys[1]] - ideal["bhd"]}
     return out

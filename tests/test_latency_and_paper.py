@@ -21,8 +21,11 @@ def test_measure_counts_the_rounds_of_each_schedule():
     assert (T + 1) / (2 * T) - 1e-9 <= res["floor"] <= (T + 1) / T
     # the floors are ratios of measured costs: only their form is checked, never a timing
     assert set(res["floors"]) == {"unguided", "guided"} and all(v > 0 for v in res["floors"].values())
-    assert set(res["round_costs"]) == {"round (unguided)", "round (guided)"}
-    assert set(res["floors_in_context"]) == {"unguided", "guided"}
+    # overheads: measured minus ideal, so measured = ideal + overhead for every planner
+    for label, (a, b) in (("unguided", ("chd0", "bhd0")), ("guided", ("chd", "bhd"))):
+        ideal = latency.ideal_seconds(res["configs"]["chd"], res["costs"], label == "guided")
+        assert res["overheads"][label]["chd"] == pytest.approx(res["seconds"][a] - ideal["chd"])
+        assert res["overheads"][label]["bhd"] == pytest.approx(res["seconds"][b] - ideal["bhd"])
     calls = {key: c for _, key, _, _, c in res["rows"]}
     assert calls["chd0"] == 0 and calls["bhd0"] == 0
 
@@ -77,7 +80,3 @@ def test_ideal_seconds_follow_the_schedules():
     # an HL slower than LL + classifier hides the gradient completely
     slow_hl = dict(costs, **{"HL call": 5.0})
     assert latency.ideal_seconds(cfg, slow_hl, guided=True)["chd"] == 5.0 + (T - 1) * 5.0 + 3.5
-    # in-context round costs replace the max of isolated calls for the T-1 overlapped rounds only
-    ctx = dict(costs, **{"round (unguided)": 3.6, "round (guided)": 4.2})
-    assert latency.ideal_seconds(cfg, ctx, guided=False) == {"bhd": T * 4.0, "chd": 1.0 + (T - 1) * 3.6 + 3.0}
-    assert latency.ideal_seconds(cfg, ctx, guided=True)["chd"] == pytest.approx(1.0 + (T - 1) * 4.2 + 3.5)

@@ -44,6 +44,8 @@ CANDIDATES = (
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 3000}),
     ("HL: width 64, lr 3e-3, batch 256, 6000 steps",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 6000}),
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000}),
 )
 
 

@@ -9,10 +9,10 @@ raises ``NotImplementedError`` gives ``passed=False`` and a message starting wit
 =====================================  ==========================================================
 check                                  paper
 =====================================  ==========================================================
-:func:`check_async_hl_guidance`        Eqs. (asy classifier 1-2), Sec. 3.2 / Appendix D.3
-:func:`check_segment_log_p`            Eq. (chd classifier segment), Sec. 3.2 / Appendix D.4
-:func:`check_async_schedule`           Eq. (chd asy update) and Algorithm 2 (CHD Sampling)
-:func:`check_lambda_sweep`             the guidance scale lambda^g of Eq. (asy classifier 1)
+:func:`check_async_hl_guidance`        Eqs. (10)–(11), Sec. 3.2 / Appendix D.3
+:func:`check_segment_log_p`            Eq. (13), Sec. 3.2 / Appendix D.4
+:func:`check_async_schedule`           Eq. (9) and Algorithm 2 (CHD Sampling)
+:func:`check_lambda_sweep`             the guidance scale lambda^g of Eq. (10)
 =====================================  ==========================================================
 
 The checks do not import the reference solutions (``exercises/solutions.py``); each computes
@@ -109,7 +109,7 @@ def _tensor_result(out, like: Tensor, what: str) -> Optional[CheckResult]:
 @_guarded
 def check_async_hl_guidance(fn) -> CheckResult:
     """Check ``fn(mean_g, var_g, grad_g, beta_t, lambda_g) -> Tensor``, the asynchronous HL
-    guidance of Eqs. (asy classifier 1-2):
+    guidance of Eqs. (10)–(11):
 
         mu_theta_g(tau^g_t, t) + lambda_g * Sigma^g_t * sqrt(1 - beta_t) * grad_{tau^g} log p_phi(O | tau^g_t, mu_theta_x)
 
@@ -148,20 +148,20 @@ def check_async_hl_guidance(fn) -> CheckResult:
         slips = [
             (mean + lam * var * grad,
              "result differs when beta_t != 0: did you forget the sqrt(1 - beta_t) chain-rule factor "
-             "d tau^g_t / d mu_theta_g of Eq. (asy classifier 2)?"),
+             "d tau^g_t / d mu_theta_g of Eq. (11)?"),
             (mean + lam * var * (1 - beta) * grad,
              "you multiplied by (1 - beta_t); the chain-rule factor is its square root, sqrt(1 - beta_t)"),
             (mean + lam * var * math.sqrt(beta) * grad,
              "you used sqrt(beta_t); the chain-rule factor is sqrt(1 - beta_t) (the forward step "
              "q(tau^g_t | tau^g_{t-1}) has mean sqrt(1 - beta_t) tau^g_{t-1})"),
             (mean + lam * var * grad / math.sqrt(1 - beta),
-             "you divided by sqrt(1 - beta_t); multiply by it (Eq. asy classifier 2)"),
+             "you divided by sqrt(1 - beta_t); multiply by it (Eq. (11))"),
             (mean - lam * var * math.sqrt(1 - beta) * grad,
              "the sign is flipped: guidance moves the mean UP the gradient of log p_phi(O | .), add the term"),
             (mean + lam * math.sqrt(1 - beta) * grad,
-             "the variance Sigma^g_t is missing: the step is lambda_g * Sigma^g_t * J^Asy (Eq. asy classifier 1)"),
+             "the variance Sigma^g_t is missing: the step is lambda_g * Sigma^g_t * J^Asy (Eq. (10))"),
             (mean + lam * var.sqrt() * math.sqrt(1 - beta) * grad,
-             "you scaled by sqrt(Sigma^g_t), the standard deviation; Eq. (asy classifier 1) uses the variance"),
+             "you scaled by sqrt(Sigma^g_t), the standard deviation; Eq. (10) uses the variance"),
             (mean + var * math.sqrt(1 - beta) * grad,
              "lambda_g is missing: the guidance term is scaled by lambda_g"),
             (lam * var * math.sqrt(1 - beta) * grad,
@@ -175,7 +175,7 @@ def check_async_hl_guidance(fn) -> CheckResult:
         zero_beta = case(2, (2, K, 4), 0.0, 1.7)
         if _close(run(zero_beta), expected(*zero_beta)):
             return _fail("correct when beta_t = 0 but not when beta_t != 0: check the chain-rule "
-                         "factor sqrt(1 - beta_t) of Eq. (asy classifier 2)")
+                         "factor sqrt(1 - beta_t) of Eq. (11)")
         err = (out - expected(*main)).abs().max().item()
         return _fail(f"result differs from mean_g + lambda_g * var_g * sqrt(1 - beta_t) * grad_g "
                      f"(max abs error {err:.3g} at beta_t={beta}, lambda_g={lam})")
@@ -191,7 +191,7 @@ def check_async_hl_guidance(fn) -> CheckResult:
             return _fail(f"with {label}: {bad.message}")
         if not _close(out, expected(*c)):
             return _fail(f"wrong with {label} (max abs error {(out - expected(*c)).abs().max().item():.3g})")
-    return _ok("async_hl_guidance matches Eqs. (asy classifier 1-2) on 5 random cases "
+    return _ok("async_hl_guidance matches Eqs. (10)–(11) on 5 random cases "
                "(elementwise and broadcast Sigma, beta_t in [0, 0.9], lambda_g in [0, 4]).")
 
 
@@ -225,7 +225,7 @@ def _segment_reference(net, tau_g: Tensor, tau_x: Tensor, t: int, N: int) -> Ten
 @_guarded
 def check_segment_log_p(fn) -> CheckResult:
     """Check ``fn(net, tau_g, tau_x, t, n_segments) -> [B]``, the segment-wise coupled classifier
-    of Eq. (chd classifier segment):
+    of Eq. (13):
 
         log p_phi(O_{1:N} = 1 | tau^g_t, tau^x_t) = sum_{i=1}^N  net(tau^x_{t,i}, t, (g_{t,i}, g_{t,i+1}))
 
@@ -286,7 +286,7 @@ def check_segment_log_p(fn) -> CheckResult:
                      "from tau_g itself (torch.cat of g_i and g_{i+1}), so that the LL -> HL feedback exists")
     if dx is None or not _close(dx, rx, 1e-4):
         return _fail("the gradient with respect to tau_x is wrong")
-    return _ok("segment_log_p matches sum_i net(tau^x_i, t, (g_i, g_{i+1})) of Eq. (chd classifier segment) "
+    return _ok("segment_log_p matches sum_i net(tau^x_i, t, (g_i, g_{i+1})) of Eq. (13) "
                "for B = 1 and B = 3 plans, and its gradients in tau^g and tau^x are right.")
 
 
@@ -301,7 +301,7 @@ def _diagnose_segment(out, ref, net, tau_g, tau_x, t, N, h, several=False) -> Ch
     per_seg = net(tau_x, tt, good_pairs)
     slips = [
         (per_seg.reshape(B, N).mean(1),
-         "you averaged over the segments: Eq. (chd classifier segment) is a PRODUCT of the segment "
+         "you averaged over the segments: Eq. (13) is a PRODUCT of the segment "
          "probabilities p_phi(O_i | g_i, tau^x_i), so log p(O_{1:N}) is a SUM over segments i"),
         ((h - 1) * per_seg.reshape(B, N).sum(1),
          "you multiplied by h - 1 (the library's reward unit, 1 / reward_scale); this exercise asks "
@@ -424,9 +424,8 @@ def schedule_problems(rounds, T: int) -> List[str]:
 
 @_guarded
 def check_async_schedule(fn) -> CheckResult:
-    """Check ``fn(T) -> list of rounds``, the asynchronous schedule of Algorithm 2 / Eq. (chd asy
-    update): valid by its dependencies (:func:`schedule_problems`) and using the minimal T + 1
-    sequential rounds, for T in (1, 2, 3, 5, 32)."""
+    """Check ``fn(T) -> list of rounds``, the asynchronous schedule of Algorithm 2 / Eq. (9): valid
+    by its dependencies (:func:`schedule_problems`) and using the minimal T + 1 sequential rounds, for T in (1, 2, 3, 5, 32)."""
     for T in (3, 1, 2, 5, 32):
         rounds = _call(fn, T)
         problems = schedule_problems(rounds, T)
@@ -443,7 +442,7 @@ def check_async_schedule(fn) -> CheckResult:
                 msg += (". This looks like the synchronous chain (HL step, then LL step, in turn): "
                         "let LL step t+1 run in the same round as HL step t")
             return _fail(msg + shown)
-    return _ok("async_schedule respects every dependency of Eq. (chd asy update) and takes the minimal "
+    return _ok("async_schedule respects every dependency of Eq. (9) and takes the minimal "
                "T + 1 rounds (T = 1, 2, 3, 5, 32).")
 
 
@@ -488,7 +487,7 @@ class FakeSweepPlanner:
 @_guarded
 def check_lambda_sweep(fn) -> CheckResult:
     """Check ``fn(planner, lambdas, env_id, episodes, seed) -> {float(lambda): Scores}`` on a
-    :class:`FakeSweepPlanner`: one Scores per lambda^g (Eq. asy classifier 1's guidance scale),
+    :class:`FakeSweepPlanner`: one Scores per lambda^g (Eq. (10)'s guidance scale),
     each made by ``planner.with_options(lambda_g=lam)``, all on the SAME seeded episodes
     (paired), with the requested env, episode count and ``reference=False``."""
     from chdlite.evaluation import Scores

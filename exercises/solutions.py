@@ -15,13 +15,13 @@ Tensor = torch.Tensor
 
 # ---------------------------------------------------------------- exercise 1
 def async_hl_guidance(mean_g: Tensor, var_g: Tensor, grad_g: Tensor, beta_t: float, lambda_g: float) -> Tensor:
-    """Eqs. (asy classifier 1-2): mu_theta_g + lambda_g Sigma^g_t sqrt(1 - beta_t) grad log p_phi."""
+    """Eqs. (10)–(11): mu_theta_g + lambda_g Sigma^g_t sqrt(1 - beta_t) grad log p_phi."""
     return mean_g + lambda_g * var_g * math.sqrt(1.0 - float(beta_t)) * grad_g
 
 
 # ---------------------------------------------------------------- exercise 2
 def segment_log_p(net, tau_g: Tensor, tau_x: Tensor, t: int, n_segments: int) -> Tensor:
-    """Eq. (chd classifier segment): sum_i net(tau^x_{t,i}, t, (g_{t,i}, g_{t,i+1})), [B]."""
+    """Eq. (13): sum_i net(tau^x_{t,i}, t, (g_{t,i}, g_{t,i+1})), [B]."""
     pairs = torch.cat([tau_g[:, :-1], tau_g[:, 1:]], dim=-1).reshape(-1, 2 * tau_g.shape[-1])   # [B*N, 8]
     tt = torch.full((tau_x.shape[0],), int(t), dtype=torch.long, device=tau_x.device)
     return net(tau_x, tt, pairs).reshape(-1, n_segments).sum(1)

@@ -6,7 +6,8 @@ Each candidate of :data:`CANDIDATES` replaces model fields of the registered ``b
 config; the command trains it (or loads it from the cache), evaluates it on validation episodes
 (seeds from ``chdlite.mechanisms.VAL_SEED``, never the test seeds of the tables), and records
 success, D4RL score, the coherence of its plans (share of plans with an inner subgoal inside a
-wall, states inside walls) and the seconds each component took to train (one thread). A row
+wall, states inside walls), the success of the same planner without its HL classifier, and the
+seconds each component took to train (one thread, as its checkpoint recorded them). A row
 "LL between expert subgoals" (:class:`ExpertSubgoals`) gives the first candidate's LL the
 expert's own subgoals instead of the HL's, which says whether the HL or the LL limits it. It writes
 ``results/recipe-<budget>-<maze>.json``; :func:`table` prints it.
@@ -71,7 +72,8 @@ class ExpertSubgoals:
 
 
 def train_seconds(planner) -> dict:
-    """CPU seconds each trained component of a hierarchical planner took, from its checkpoints."""
+    """Seconds each trained component of a hierarchical planner took to train (wall clock, as its
+    checkpoint recorded them; one thread, so CPU seconds on a machine with nothing else running)."""
     return {k: float(v["extra"]["train_seconds"]) for k, v in planner.payloads.items() if v is not None}
 
 
@@ -94,12 +96,20 @@ def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: i
                      seed=val_seed, reference=False, progress=progress)
         coh = coherence.scores_coherence(s, layout)
         summ = coherence.summarise(coh)
+        # the same HL without its classifier: BHD's guidance scale is chosen later, on validation
+        s0 = None if expert or cfg.classifier == "none" else evaluate(
+            planner.with_options(classifier="none"), cfg.env_id, episodes=val_episodes, seed=val_seed,
+            reference=False, progress=progress)
         res["candidates"].append({
             "name": name, "model": model, "expert_subgoals": expert, "success": s.success, "d4rl": d4rl_scores(s),
             "train_seconds": {"ll": train_seconds(planner)["ll"]} if expert else train_seconds(planner),
             "load_seconds": load_s,
             "subgoal_in_wall_rate": float(np.mean([(r["subgoals_in_walls"] or 0) > 0 for r in coh])),
-            "states_in_walls": summ["states_in_walls"]["mean"], "crosses_wall": summ["crosses_wall"]["rate"]})
+            "states_in_walls": summ["states_in_walls"]["mean"], "crosses_wall": summ["crosses_wall"]["rate"],
+            "success_unguided": None if s0 is None else s0.success,
+            "d4rl_unguided": None if s0 is None else d4rl_scores(s0),
+            "subgoal_in_wall_rate_unguided": None if s0 is None else float(np.mean(
+                [(r["subgoals_in_walls"] or 0) > 0 for r in coherence.scores_coherence(s0, layout)]))})
         if out is not None:
             write_json_atomic(out, jsonable(res))
     return res
@@ -110,14 +120,16 @@ def table(res) -> str:
         res = json.loads(Path(res).read_text(encoding="utf-8"))
     lines = [f"BHD on {res['maze']}, {res['val_episodes']} validation episodes (seeds {res['val_seed']}..), "
              f"commit {str(res.get('commit'))[:10]}",
-             f"{'candidate':40s} {'success':>8s} {'D4RL':>14s} {'subgoal in wall':>16s} {'states in walls':>16s} "
-             f"{'train CPU s (HL + LL + cls)':>28s}"]
+             f"{'candidate':48s} {'success':>8s} {'D4RL':>14s} {'subgoal in wall':>16s} {'states in walls':>16s} "
+             f"{'unguided success':>17s} {'train s (HL + LL + cls)':>24s}"]
     for c in res["candidates"]:
         d = np.asarray(c["d4rl"], dtype=np.float64)
         ts = c["train_seconds"]
-        lines.append(f"{c['name']:40s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
-                     f"{100 * c['subgoal_in_wall_rate']:15.0f}% {100 * c['states_in_walls']:15.0f}% "
-                     f"{' + '.join(f'{v:.0f}' for v in ts.values()):>28s}")
+        su = c.get("success_unguided")
+        unguided = "" if su is None else f"{100 * np.mean(su):.0f}%"
+        lines.append(f"{c['name']:48s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
+                     f"{100 * c['subgoal_in_wall_rate']:15.0f}% {100 * c['states_in_walls']:15.0f}% {unguided:>17s} "
+                     f"{' + '.join(f'{v:.0f}' for v in ts.values()):>24s}")
     return "\n".join(lines)
 
 

@@ -18,5 +18,7 @@ def test_recipe_records_validation_scores_and_training_costs(isolated_cache, tmp
     assert res["val_seed"] == VAL_SEED and len(c["success"]) == 2 and len(c["d4rl"]) == 2
     assert set(c["train_seconds"]) >= {"hl", "ll"} and all(v >= 0 for v in c["train_seconds"].values())
     assert 0.0 <= c["subgoal_in_wall_rate"] <= 1.0 and np.isfinite(c["states_in_walls"])
+    # the unguided evaluation of the same candidate, on the same validation episodes
+    assert len(c["success_unguided"]) == 2 and expert["success_unguided"] is None
     assert json.loads(out.read_text())["candidates"][0]["name"] == "tiny"
     assert "tiny" in recipe.table(out)

@@ -425,7 +425,8 @@ def schedule_problems(rounds, T: int) -> List[str]:
 @_guarded
 def check_async_schedule(fn) -> CheckResult:
     """Check ``fn(T) -> list of rounds``, the asynchronous schedule of Algorithm 2 / Eq. (9): valid
-    by its dependencies (:func:`schedule_problems`) and using the minimal T + 1 sequential rounds, for T in (1, 2, 3, 5, 32)."""
+    by its dependencies (:func:`schedule_problems`) and using the minimal T + 1 sequential
+    rounds, for T in (1, 2, 3, 5, 32)."""
     for T in (3, 1, 2, 5, 32):
         rounds = _call(fn, T)
         problems = schedule_problems(rounds, T)

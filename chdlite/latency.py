@@ -28,7 +28,7 @@ from chdlite import data as data_lib
 from chdlite.envs.maps import get_layout
 from chdlite.guidance import in_guidance_window
 from chdlite.classifiers import build_classifier
-from chdlite.concurrency import Concurrent, trace_network
+from chdlite.concurrency import trace_network
 from chdlite.domain import PAIR_DIM
 from chdlite.planners import bhd, chd, diffuser
 from chdlite.planners.hierarchy import build_hl, build_ll, levels
@@ -227,16 +227,17 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
         rows.append((name, planner, key))
     obs, goal = start_goal(maze)
     timed = time_rows(rows, obs, goal, plans, warmup)
+    seconds = {key: sec for key, (sec, _) in timed.items()}
     by_key = {key: planner for _, planner, key in rows}
     costs = component_costs(by_key["chd"], by_key["bhd"])
     hl_c, ll_c = costs["HL call"], costs["LL call (CHD)"]
     return {"maze": maze, "T": T, "plans": plans, "configs": {"flat": cfg_flat, "bhd": cfg_bhd, "chd": cfg_chd},
             "rows": [(name, key, timed[key][0], timed[key][1].get("rounds", T), timed[key][1].get("classifier_calls", 0))
                      for name, _, key in rows],
-            "seconds": {key: sec for key, (sec, _) in timed.items()}, "costs": costs,
+            "seconds": seconds, "costs": costs,
             "floor": (T + 1) * max(hl_c, ll_c) / (T * (hl_c + ll_c)), "threads": torch.get_num_threads(),
             "floors": floors(cfg_chd, costs),
-            "overheads": overheads(cfg_chd, costs, {key: sec for key, (sec, _) in timed.items()})}
+            "overheads": overheads(cfg_chd, costs, seconds)}
 
 
 def floors(cfg_chd, costs: dict) -> dict:

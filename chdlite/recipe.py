@@ -71,6 +71,11 @@ class ExpertSubgoals:
         return self.bhd.plan(obs, goal_xy, seed=seed, subgoals=sub)
 
 
+def plans_with_subgoal_in_wall(coh) -> float:
+    """Share of plans (rows of ``coherence.scores_coherence``) with an inner subgoal in a wall."""
+    return float(np.mean([(r["subgoals_in_walls"] or 0) > 0 for r in coh]))
+
+
 def train_seconds(planner) -> dict:
     """Seconds each trained component of a hierarchical planner took to train (wall clock, as its
     checkpoint recorded them; one thread, so CPU seconds on a machine with nothing else running)."""
@@ -104,12 +109,12 @@ def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: i
             "name": name, "model": model, "expert_subgoals": expert, "success": s.success, "d4rl": d4rl_scores(s),
             "train_seconds": {"ll": train_seconds(planner)["ll"]} if expert else train_seconds(planner),
             "load_seconds": load_s,
-            "subgoal_in_wall_rate": float(np.mean([(r["subgoals_in_walls"] or 0) > 0 for r in coh])),
+            "subgoal_in_wall_rate": plans_with_subgoal_in_wall(coh),
             "states_in_walls": summ["states_in_walls"]["mean"], "crosses_wall": summ["crosses_wall"]["rate"],
             "success_unguided": None if s0 is None else s0.success,
             "d4rl_unguided": None if s0 is None else d4rl_scores(s0),
-            "subgoal_in_wall_rate_unguided": None if s0 is None else float(np.mean(
-                [(r["subgoals_in_walls"] or 0) > 0 for r in coherence.scores_coherence(s0, layout)]))})
+            "subgoal_in_wall_rate_unguided": None if s0 is None else
+            plans_with_subgoal_in_wall(coherence.scores_coherence(s0, layout))})
         if out is not None:
             write_json_atomic(out, jsonable(res))
     return res

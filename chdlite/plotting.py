@@ -1,9 +1,13 @@
-"""Drawing mazes, plans and executed paths in PointMaze (x, y) coordinates."""
+"""Drawing mazes, plans and executed paths in PointMaze (x, y) coordinates, and kitchen states."""
 from __future__ import annotations
 
-import numpy as np
-from matplotlib.patches import Rectangle
+from typing import Optional
 
+import numpy as np
+from matplotlib.patches import FancyBboxPatch, Rectangle
+
+from chdlite.envs import kitchen_domain as kd
+from chdlite.envs.kitchen import SUBTASK_NAMES
 from chdlite.envs.maps import MazeLayout, get_layout
 
 WALL_COLOUR = "#3c4050"
@@ -80,4 +84,69 @@ def draw_maze(ax, layout_or_env, start=None, goal=None, plan=None, subgoals=None
     ax.set_yticks([])
     if title is not None:
         ax.set_title(title)
+    return ax
+
+
+# ---------------------------------------------------------------- the toy kitchen
+_KITCHEN_BOXES = {       # place: (x, y, width, height) in an 11 x 6 scene
+    "Fridge": (0.2, 0.6, 2.0, 4.8), "Cabinet": (2.5, 4.0, 6.0, 1.4), "Counter": (2.5, 0.6, 2.2, 2.0),
+    "Sink": (4.9, 0.6, 1.7, 2.0), "Stove": (6.8, 0.6, 1.7, 2.0), "Table": (8.8, 0.6, 2.2, 2.8),
+    "Hand": (8.8, 4.0, 2.2, 1.4),
+}
+_KITCHEN_COLOURS = {"Chicken": "#e6a15c", "Pot": "#7f8c8d", "Lid": "#b0b7bb", "Bowl": "#5dade2",
+                    "Salt": "#f4f6f7", "Pepper": "#34495e", "Kettle": "#c0392b"}
+
+
+def draw_kitchen(ax, state, title: Optional[str] = None, finished=None):
+    """Draw one kitchen state: places as boxes, objects as labelled chips in them.
+
+    A closed fridge or cabinet is shaded (its contents cannot be reached); running water and a
+    lit stove are marked; what the pot holds is written on it; the meal's progress is the line
+    below. ``finished`` (bool [10], optional) ticks the sub-tasks done so far."""
+    s = kd.check_state(np.asarray(state))
+    v = lambda row: kd.value(s, row)
+    ax.set_xlim(0, 11.2)
+    ax.set_ylim(-0.9 if finished is None else -2.2, 5.6)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    for place, (x, y, w, h) in _KITCHEN_BOXES.items():
+        closed = place in kd.CONTAINERS and v(place) == "Closed"
+        lit = (place == "Sink" and v("Faucet") == "On") or (place == "Stove" and v("StoveKnob") == "On")
+        face = "#d5d8dc" if closed else ("#fdebd0" if lit else "white")
+        ax.add_patch(Rectangle((x, y), w, h, facecolor=face, edgecolor="k", lw=1.2,
+                               hatch="//" if closed else None))
+        label = place + (f"\n{v(place).lower()}" if place in kd.CONTAINERS else "")
+        label += {"Sink": f"\nwater {v('Faucet').lower()}", "Stove": f"\nfire {v('StoveKnob').lower()}"}.get(place, "")
+        ax.text(x + 0.08, y + 0.08, label, fontsize=6.5, va="bottom", weight="bold")
+    slots = {place: 0 for place in _KITCHEN_BOXES}
+    for obj in kd.MOVABLE:
+        where = v(obj)
+        if where in ("InPot", "OnPot", "InBowl"):
+            continue
+        x, y, w, h = _KITCHEN_BOXES[where]
+        k = slots[where]
+        slots[where] += 1
+        cols = max(1, int(w // 1.05))
+        cx, cy = x + 0.08 + (k % cols) * 1.05, y + h - 0.55 - (k // cols) * 0.62
+        extra = []
+        if obj == "Pot":
+            extra = [o.lower() for o in ("Chicken", "Lid") if v(o) in ("InPot", "OnPot")]
+            extra += ["water"] if v("PotWater") == "Full" else []
+        if obj == "Bowl" and v("Chicken") == "InBowl":
+            extra = ["chicken"]
+        ax.add_patch(FancyBboxPatch((cx, cy), 0.95, 0.4, boxstyle="round,pad=0.03",
+                                    facecolor=_KITCHEN_COLOURS[obj], edgecolor="k", lw=0.8))
+        dark = obj in ("Pepper", "Pot", "Kettle")
+        ax.text(cx + 0.475, cy + 0.2, obj, fontsize=6.5, ha="center", va="center", color="w" if dark else "k")
+        if extra:
+            ax.text(cx + 0.475, cy - 0.08, "+" + ",".join(extra), fontsize=5.5, ha="center", va="top")
+    ax.text(0.2, 0.15, f"chicken {v('ChickenState').lower()}  ·  pot {v('PotWater').lower()}  ·  "
+            f"seasoning {v('Seasoning').lower()}", fontsize=7.5, va="top")
+    if finished is not None:
+        f = np.asarray(finished, dtype=bool)
+        for k, name in enumerate(SUBTASK_NAMES):
+            ax.text(0.2 + (k % 2) * 5.5, -0.45 - (k // 2) * 0.34, ("✓ " if f[k] else "· ") + name,
+                    fontsize=6.5, color="k" if f[k] else "0.55", va="top")
+    if title:
+        ax.set_title(title, fontsize=9)
     return ax

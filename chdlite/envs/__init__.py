@@ -1,4 +1,5 @@
-"""Maze environments: a pymunk twin of D4RL Maze2D, its maps, and the waypoint expert.
+"""The book's environments: a pymunk twin of D4RL Maze2D (its maps, the waypoint expert) and the
+toy symbolic kitchen (:mod:`chdlite.envs.kitchen`).
 
 Importing this package registers the Gymnasium ids
 
@@ -6,7 +7,12 @@ Importing this package registers the Gymnasium ids
     chdlite/PymunkMaze-Medium-v0  (600 steps)
     chdlite/PymunkMaze-Large-v0   (800 steps)
 
-``gymnasium.make(id, task="multi2d")`` switches to random goals.
+    chdlite/Kitchen-Easy-v0       (100 actions)
+    chdlite/Kitchen-Medium-v0     (120 actions)
+    chdlite/Kitchen-Hard-v0       (140 actions)
+
+``gymnasium.make(id, task="multi2d")`` switches a maze to random goals, and
+``gymnasium.make(id, task="multi")`` a kitchen to random terminal states.
 """
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ from chdlite.envs.expert import WaypointExpert
 from chdlite.envs.maps import (ENV_IDS, EPISODE_STEPS, GOAL_CELLS, MAPS, MAZE_NAMES, MazeLayout,
                                get_layout)
 from chdlite.envs.maze import GOAL_THRESHOLD, PymunkMazeEnv
+from chdlite.envs import kitchen as _kitchen
 
 
 def _register() -> None:
@@ -28,6 +35,7 @@ def _register() -> None:
 
 
 _register()
+_kitchen._register()
 
 __all__ = ["ENV_IDS", "EPISODE_STEPS", "GOAL_CELLS", "GOAL_THRESHOLD", "MAPS", "MAZE_NAMES",
            "MazeLayout", "PymunkMazeEnv", "WaypointExpert", "get_layout"]

@@ -28,8 +28,8 @@ SETTINGS: Dict[str, dict] = {
     # more redundant behaviour; it was set so that the mean demonstration length lands near the
     # table's 50 / 70 / 90 (``tests/test_kitchen.py`` checks it).
     "easy": dict(demo_length=50, episode_steps=100, flat_horizon=96, ll_horizon=10, redundancy=0.25),
-    "medium": dict(demo_length=70, episode_steps=120, flat_horizon=112, ll_horizon=12, redundancy=0.48),
-    "hard": dict(demo_length=90, episode_steps=140, flat_horizon=128, ll_horizon=14, redundancy=0.62),
+    "medium": dict(demo_length=70, episode_steps=120, flat_horizon=112, ll_horizon=12, redundancy=0.50),
+    "hard": dict(demo_length=90, episode_steps=140, flat_horizon=128, ll_horizon=14, redundancy=0.65),
 }
 TASKS = ("single", "multi")
 N_SUBGOALS = 10

@@ -10,8 +10,10 @@ A demonstration is made in two passes:
 2. **Redundant behaviours**: at every point where the hand is empty, with probability
    ``SETTINGS[d]["redundancy"]`` (again and again, geometrically), one behaviour that changes
    nothing is inserted: open-and-close a door, pick-and-put-back an object, or carry an object to
-   another surface and back. A behaviour is only kept if the segment it lands in (the actions
-   between two sub-task completions) stays within the LL horizon of the setting.
+   another surface and back; never the same behaviour twice in a row (three in a row is what
+   ``chdlite.kitchen_eval.repetition_trap`` calls a loop). A behaviour is only kept if the segment it lands in (the actions
+   between two sub-task completions) stays within the LL horizon of the setting, and the whole
+   demonstration within the flat planners' horizon.
 
 The paper says at most 10 actions per sub-task and gives LL horizons of 10 / 12 / 14 with mean
 demonstration lengths of 50 / 70 / 90; with ten sub-tasks a mean of 90 needs more than 9 actions
@@ -211,17 +213,21 @@ def demonstrate(problem: Problem, difficulty: str, rng: np.random.Generator) -> 
     seg_len = np.bincount(seg_of, minlength=N_SUBGOALS)
     if seg_len.max() > cap:
         raise RuntimeError(f"a scripted segment has {seg_len.max()} actions, more than the cap {cap}")
+    flat, total = SETTINGS[difficulty]["flat_horizon"], len(base)   # the flat planners' horizon
     out: List[Tuple[str, str]] = []
     for i, act in enumerate(base):
         s = states[i]
         finished_before = (finished >= 0) & (finished <= i)
         if kd.held(s) is None:
+            last = None
             while rng.random() < p:
                 extra = _redundant(s, rng)
-                if extra and seg_len[seg_of[i]] + len(extra) <= cap and \
+                if extra and extra != last and seg_len[seg_of[i]] + len(extra) <= cap and total + len(extra) <= flat and \
                         _changes_nothing(s, extra, problem.goal, finished_before):
                     out.extend(extra)
                     seg_len[seg_of[i]] += len(extra)
+                    total += len(extra)
+                    last = extra
         out.append(act)
     states, finished, bad = _run(problem, out)
     assert bad < 0 and np.array_equal(states[-1], problem.goal)

@@ -33,6 +33,35 @@ ABLATIONS = {
     "multi2d": {"none": (142.4, 4.8), "hl": (146.9, 5.0), "trajectory": (152.2, 5.3), "chd": (165.6, 3.7)},
 }
 
+#: Table 1 (robot task planning, Kitchen World), completed sub-tasks of 10, mean +- as printed,
+#: 1000 trials: KITCHEN_RESULTS[task][difficulty][method]. The VLM row is ChatGPT-4o, which
+#: cannot run offline; it is shown, labelled as the paper's, never re-run.
+KITCHEN_RESULTS = {
+    "single": {
+        "easy": {"vlm": (4.71, 0.8), "transformer": (5.03, 0.8), "diffuser": (6.34, 1.4), "bhd": (6.94, 1.3),
+                 "chd": (8.01, 1.6)},
+        "medium": {"vlm": (3.87, 0.9), "transformer": (4.37, 0.7), "diffuser": (3.51, 1.6), "bhd": (5.35, 1.9),
+                   "chd": (5.73, 1.4)},
+        "hard": {"vlm": (3.54, 1.1), "transformer": (4.03, 0.9), "diffuser": (2.43, 1.9), "bhd": (4.17, 1.7),
+                 "chd": (5.10, 1.6)},
+    },
+    "multi": {
+        "easy": {"vlm": (4.45, 0.8), "transformer": (4.92, 0.8), "diffuser": (5.85, 1.3), "bhd": (6.81, 1.5),
+                 "chd": (7.34, 1.4)},
+        "medium": {"vlm": (3.89, 0.8), "transformer": (4.45, 0.7), "diffuser": (3.14, 1.5), "bhd": (4.93, 1.2),
+                   "chd": (5.65, 1.7)},
+        "hard": {"vlm": (3.41, 1.0), "transformer": (4.02, 1.0), "diffuser": (2.08, 1.8), "bhd": (3.84, 1.4),
+                 "chd": (4.52, 1.6)},
+    },
+}
+
+#: Table 2 (ablations), kitchen rows: averages of completed sub-tasks over Easy, Medium, Hard
+#: (its footnote says 10,000 trials per setting, where Table 1 says 1000).
+KITCHEN_ABLATIONS = {
+    "single": {"none": (4.52, 2.2), "hl": (5.53, 1.7), "trajectory": (5.77, 1.4), "chd": (6.28, 1.5)},
+    "multi": {"none": (4.16, 2.4), "hl": (5.18, 1.5), "trajectory": (5.42, 1.5), "chd": (5.84, 1.6)},
+}
+
 #: Table 3, maze navigation, 8x RTX A5000: training hours to convergence, seconds per plan.
 TIMES = {
     "train_hours": {"diffuser": 15.0, "bhd": 5.0, "chd": 5.2},

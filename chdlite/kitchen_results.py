@@ -1,0 +1,201 @@
+"""The kitchen's results command: planners scored on held-out problems, beside the paper's Table 1.
+
+    python -m chdlite.kitchen_results --out results/kitchen-default.json
+    python -m chdlite.kitchen_results --settings easy-single --planners transformer --episodes 50
+
+Seeds: a setting's demonstrations are problems ``default_rng(k)``, k < n_demos (at most
+:data:`TRAIN_SEEDS`); validation problems start at :data:`VAL_SEED` and test problems at
+:data:`TEST_SEED`, so no test problem was trained on or tuned on. Every planner of a setting is
+scored on the same test problems (paired). Beside the planners the file holds two references on
+those problems: the scripted demonstrator (how long the demonstrations are) and the optimal plan
+(A*, the normaliser of the steps per sub-task, Fig. 5).
+
+The file is rewritten after every (setting, planner) pair, and a rerun with the same arguments
+keeps the pairs already there (``--resume``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from chdlite.cache import atomic_write, cache_dir, plain
+from chdlite.configs import resolve_budget
+from chdlite.envs import kitchen_domain as kd
+from chdlite.envs.kitchen import SETTINGS, TASKS, Problem, sample_problem
+from chdlite.envs.kitchen_demos import demonstrate, optimal_plan
+from chdlite.kitchen_eval import execute, normalized_cumulative_steps
+from chdlite.paper import KITCHEN_RESULTS
+from chdlite.results import git_state, machine_info, paired_difference, write_json_atomic
+
+TRAIN_SEEDS = 100_000          # demonstrations use problem seeds below this
+VAL_SEED = 500_000
+TEST_SEED = 1_000_000
+PLANNERS = ("transformer",)    # the diffusion planners on tokens join here
+SCHEMA = 1
+
+
+def setting_names() -> List[str]:
+    return [f"{d}-{t}" for t in TASKS for d in SETTINGS]
+
+
+def test_problems(task: str, episodes: int, seed: int = TEST_SEED) -> List[Problem]:
+    """The problems of ``episodes`` test episodes: problem k from ``default_rng(seed + k)``."""
+    return [sample_problem(np.random.default_rng(seed + k), task) for k in range(episodes)]
+
+
+def training_problems(task: str, n_demos: int, data_seed: int = 0) -> set:
+    """The distinct problems a planner's demonstrations were made from. A Single problem has few
+    free choices (about a thousand initial states), so many test problems repeat a training one:
+    the file reports the share and the score on the unseen ones."""
+    return {sample_problem(np.random.default_rng(data_seed + k), task) for k in range(n_demos)}
+
+
+def cached_optimal_plan(problem: Problem) -> List[tuple]:
+    """:func:`optimal_plan`, cached on disk by the problem (the search takes about a second)."""
+    key = "-".join(map(str, problem.initial)) + "_" + "-".join(map(str, problem.goal))
+    path = cache_dir() / "kitchen-optimal" / f"{key}.json"
+    if path.exists():
+        return [tuple(a) for a in json.loads(path.read_text())]
+    plan = optimal_plan(problem)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as f:
+        json.dump(plan, f)
+    return plan
+
+
+def score(problems: Sequence[Problem], plans: Sequence[np.ndarray], difficulty: str, optimal) -> dict:
+    """Per-episode scores of ``plans`` (token arrays) and their summary."""
+    runs = [execute(p, a, difficulty) for p, a in zip(problems, plans)]
+    completed = np.array([r.completed for r in runs], dtype=float)
+    norm = np.array([normalized_cumulative_steps(r.finished, o.finished) for r, o in zip(runs, optimal)])
+    with np.errstate(all="ignore"):
+        steps_curve = [None if np.isnan(norm[:, j]).all() else float(np.nanmean(norm[:, j])) for j in range(10)]
+    n = len(runs)
+    return {
+        "completed": completed.tolist(),
+        "mean": float(completed.mean()), "std": float(completed.std(ddof=1)) if n > 1 else None,
+        "se": float(completed.std(ddof=1) / math.sqrt(n)) if n > 1 else None,
+        "all_ten": float((completed == 10).mean()),
+        "infeasible_rate": float(np.mean([r.infeasible is not None for r in runs])),
+        "infeasible_reasons": _top([r.infeasible for r in runs if r.infeasible is not None]),
+        "repetition_rate": float(np.mean([r.repetition is not None for r in runs])),
+        "executed_mean": float(np.mean([r.executed for r in runs])),
+        "normalized_cumulative_steps": steps_curve,
+        "episodes_reaching_j": [int(np.isfinite(norm[:, j]).sum()) for j in range(10)],
+    }
+
+
+def _top(reasons, k: int = 5) -> list:
+    values, counts = np.unique(np.array(reasons, dtype=object).astype(str), return_counts=True) \
+        if reasons else (np.array([]), np.array([]))
+    order = np.argsort(-counts)[:k]
+    return [[str(values[i]), int(counts[i])] for i in order]
+
+
+def train_planner(name: str, difficulty: str, task: str, budget: str, progress: bool):
+    if name == "transformer":
+        from chdlite.planners.transformer import TransformerConfig, TransformerPlanner
+        cfg = TransformerConfig.for_budget(difficulty, task, budget)
+        if cfg.n_demos > TRAIN_SEEDS:
+            raise ValueError(f"{cfg.n_demos} demonstrations would reach the validation seeds")
+        return TransformerPlanner.train(cfg, progress=progress)
+    raise ValueError(f"unknown kitchen planner {name!r}; choose from {PLANNERS}")
+
+
+def run(settings: Sequence[str], planners: Sequence[str], episodes: int, budget: str, out: Optional[Path],
+        resume: bool = True, progress: bool = True) -> dict:
+    results = {"schema": SCHEMA, "kind": "kitchen", "command": ["python -m chdlite.kitchen_results"] + sys.argv[1:],
+               "budget": budget, "episodes": episodes, "test_seed": TEST_SEED, "val_seed": VAL_SEED,
+               "train_seeds": f"0..n_demos-1 (< {TRAIN_SEEDS})", "torch_threads": torch.get_num_threads(),
+               "machine": machine_info(), "settings": {}}
+    results["commit"], results["dirty"] = git_state()
+    if resume and out is not None and out.exists():
+        old = json.loads(out.read_text())
+        if old.get("budget") == budget and old.get("episodes") == episodes and old.get("schema") == SCHEMA:
+            results["settings"] = old.get("settings", {})
+    for name in settings:
+        difficulty, task = name.split("-")
+        entry = results["settings"].setdefault(name, {"difficulty": difficulty, "task": task, "planners": {}})
+        problems = test_problems(task, episodes)
+        optimal_tokens = [np.array([kd.action_tokens(*a) for a in cached_optimal_plan(p)]) for p in problems]
+        optimal = [execute(p, a, difficulty) for p, a in zip(problems, optimal_tokens)]
+        entry["optimal_length"] = [int(o.executed) for o in optimal]
+        demos = [demonstrate(p, difficulty, np.random.default_rng(TEST_SEED + k)) for k, p in enumerate(problems)]
+        entry["demonstrator"] = score(problems, [d.actions for d in demos], difficulty, optimal)
+        entry["paper"] = KITCHEN_RESULTS[task][difficulty]
+        for planner_name in planners:
+            if planner_name in entry["planners"]:
+                continue
+            t0 = time.perf_counter()
+            planner = train_planner(planner_name, difficulty, task, budget, progress)
+            trained = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            plans = planner.plan_batch(problems)
+            row = score(problems, plans, difficulty, optimal)
+            seen = training_problems(task, planner.cfg.n_demos, planner.cfg.data_seed)
+            flags = np.array([p in seen for p in problems])
+            done = np.array(row["completed"])
+            row.update(seen_in_training=flags.tolist(), seen_share=float(flags.mean()),
+                       mean_unseen=float(done[~flags].mean()) if (~flags).any() else None,
+                       config=plain(planner.cfg, strict=False), plan_seconds_total=time.perf_counter() - t0,
+                       train_seconds=planner.payload.get("extra", {}).get("train_seconds"),
+                       load_or_train_seconds=trained, from_cache=bool(planner.payload.get("from_cache")))
+            entry["planners"][planner_name] = row
+            _pairs(entry)
+            if out is not None:
+                write_json_atomic(out, results)
+            if progress:
+                print(f"{name:14s} {planner_name:12s} completed {row['mean']:.2f} ± {row['se']:.2f}  "
+                      f"infeasible {row['infeasible_rate']:.0%}  repetition {row['repetition_rate']:.0%}  "
+                      f"seen in training {row['seen_share']:.0%}", flush=True)
+    if out is not None:
+        write_json_atomic(out, results)
+    return results
+
+
+def _pairs(entry: dict) -> None:
+    names = sorted(entry["planners"])
+    entry["paired"] = {f"{a} - {b}": paired_difference(entry["planners"][a]["completed"], entry["planners"][b]["completed"])
+                       for i, a in enumerate(names) for b in names[i + 1:]}
+
+
+def table(results: dict) -> str:
+    lines = [f"{'setting':14s} {'planner':12s} {'completed':>14s} {'paper':>12s} {'infeasible':>10s} {'repetition':>10s}"]
+    for name, e in results["settings"].items():
+        for p, row in e["planners"].items():
+            paper = e["paper"].get(p)
+            lines.append(f"{name:14s} {p:12s} {row['mean']:6.2f} ± {row['se']:.2f}  "
+                         f"{'' if paper is None else f'{paper[0]:.2f} ± {paper[1]}':>12s} "
+                         f"{row['infeasible_rate']:10.0%} {row['repetition_rate']:10.0%}")
+        d = e["demonstrator"]
+        lines.append(f"{name:14s} {'(demos)':12s} {d['mean']:6.2f}  repetition {d['repetition_rate']:.0%}")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m chdlite.kitchen_results", description=__doc__.splitlines()[0])
+    ap.add_argument("--settings", nargs="+", default=setting_names(), choices=setting_names())
+    ap.add_argument("--planners", nargs="+", default=list(PLANNERS), choices=list(PLANNERS))
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--budget", default=None)
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--no-resume", action="store_true")
+    args = ap.parse_args(argv)
+    if args.episodes < 2:
+        ap.error("--episodes must be at least 2 (standard errors need two)")
+    res = run(args.settings, args.planners, args.episodes, resolve_budget(args.budget), args.out,
+              resume=not args.no_resume)
+    print(table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,71 @@
+"""The kitchen's Transformer baseline and its results command, on tiny settings."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from chdlite import kitchen_results as R
+from chdlite.envs import kitchen as K
+from chdlite.envs import kitchen_domain as kd
+from chdlite.envs.kitchen_demos import demonstrate
+from chdlite.kitchen_eval import execute
+from chdlite.planners import transformer as T
+
+TINY = T.TransformerConfig(n_demos=12, d_model=32, n_layers=1, n_heads=2, batch_size=4, train_steps=20,
+                           lr_warmup=0)
+
+
+def test_training_sequences_supervise_only_the_actions_and_eos():
+    ids, mask = T.training_sequences(TINY)
+    assert ids.shape == (12, TINY.max_len)
+    targets = ids[:, 1:][mask[:, :-1]]
+    motions_targets = set(kd.TOKEN_ID[w] for w in kd.MOTIONS) | {kd.TOKEN_ID[w] for m in kd.SCHEMAS.values()
+                                                                 for w in m[0]} | {T.EOS}
+    assert set(targets.tolist()) <= motions_targets
+    assert (ids[:, :T.PROMPT] == torch.as_tensor(T.prompt_tokens(K.sample_problem(np.random.default_rng(0))))).all(1)[0]
+    # every supervised sequence ends with exactly one [EOS] target
+    assert ((ids[:, 1:] == T.EOS) & mask[:, :-1]).sum(1).eq(1).all()
+
+
+def test_transformer_trains_caches_and_plans_within_the_cap(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    first = T.TransformerPlanner.train(TINY, progress=False)
+    again = T.TransformerPlanner.train(TINY, progress=False)
+    assert not first.payload["from_cache"] and again.payload["from_cache"]
+    problems = R.test_problems("single", 3)
+    plans = again.plan_batch(problems)
+    cap = K.SETTINGS["easy"]["episode_steps"]
+    assert len(plans) == 3 and all(p.ndim == 2 and p.shape[1] == 2 and len(p) <= cap for p in plans)
+    assert np.array_equal(again.plan(problems[0]), plans[0])
+    with pytest.raises(ValueError, match="list of kitchen Problems"):
+        again.plan_batch([])
+
+
+def test_config_refuses_bad_settings():
+    with pytest.raises(ValueError, match="difficulty"):
+        T.TransformerConfig(difficulty="extreme")
+    with pytest.raises(ValueError, match="divisible"):
+        T.TransformerConfig(d_model=30, n_heads=4)
+
+
+def test_score_of_references_and_seed_ranges():
+    problems = R.test_problems("multi", 4)
+    assert R.TRAIN_SEEDS <= R.VAL_SEED < R.TEST_SEED
+    optimal = [execute(p, np.array([kd.action_tokens(*a) for a in R.cached_optimal_plan(p)]), "easy")
+               for p in problems]
+    assert all(o.completed == 10 for o in optimal)
+    demos = [demonstrate(p, "easy", np.random.default_rng(k)) for k, p in enumerate(problems)]
+    s = R.score(problems, [d.actions for d in demos], "easy", optimal)
+    assert s["mean"] == 10 and s["all_ten"] == 1.0 and s["infeasible_rate"] == 0
+    assert s["normalized_cumulative_steps"][-1] >= 1.0       # nothing finishes all ten faster than A*
+    cut = R.score(problems, [d.actions[:5] for d in demos], "easy", optimal)
+    assert cut["mean"] < 10 and cut["episodes_reaching_j"][-1] == 0
+
+
+def test_single_problems_repeat_often_multi_rarely():
+    seen_single = R.training_problems("single", 500)
+    seen_multi = R.training_problems("multi", 500)
+    tests = lambda task: R.test_problems(task, 60)
+    assert np.mean([p in seen_single for p in tests("single")]) > 0.2
+    assert np.mean([p in seen_multi for p in tests("multi")]) < 0.05

@@ -6,7 +6,8 @@
     plan = planner.plan(obs, goal_xy, seed=0)    # Plan(states [H, 4], actions [H, 2], subgoals)
     scores = chdlite.evaluate(planner, "chdlite/PymunkMaze-UMaze-v0", episodes=50, seed=0)
 
-Importing the package registers the Gymnasium ids ``chdlite/PymunkMaze-{UMaze,Medium,Large}-v0``.
+Importing the package registers the Gymnasium ids ``chdlite/PymunkMaze-{UMaze,Medium,Large}-v0``
+and ``chdlite/Kitchen-{Easy,Medium,Hard}-v0`` (the toy kitchen, ``chdlite.envs.kitchen``).
 """
 from chdlite import configs, envs  # noqa: F401  (envs registers the Gymnasium ids)
 from chdlite.evaluation import evaluate  # noqa: F401

@@ -180,6 +180,25 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def merge(paths: Sequence[Path]) -> dict:
+    """Join result files of disjoint settings run side by side (same budget, episodes and commit)."""
+    parts = [json.loads(Path(p).read_text()) for p in paths]
+    first = parts[0]
+    for key in ("schema", "budget", "episodes", "test_seed", "commit"):
+        values = {json.dumps(p.get(key)) for p in parts}
+        if len(values) > 1:
+            raise ValueError(f"cannot merge: the files differ in {key!r} ({sorted(values)})")
+    out = dict(first, command=[c for p in parts for c in [" ".join(p["command"])]], settings={},
+               dirty=any(p.get("dirty") for p in parts))
+    for p in parts:
+        for name, entry in p["settings"].items():
+            if name in out["settings"]:
+                raise ValueError(f"cannot merge: setting {name} is in more than one file")
+            out["settings"][name] = entry
+    out["settings"] = {n: out["settings"][n] for n in setting_names() if n in out["settings"]}
+    return out
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m chdlite.kitchen_results", description=__doc__.splitlines()[0])
     ap.add_argument("--settings", nargs="+", default=setting_names(), choices=setting_names())
@@ -188,7 +207,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--budget", default=None)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--no-resume", action="store_true")
+    ap.add_argument("--merge", nargs="+", type=Path, default=None,
+                    help="join these result files (of disjoint settings) into --out and stop")
     args = ap.parse_args(argv)
+    if args.merge:
+        if args.out is None:
+            ap.error("--merge needs --out")
+        write_json_atomic(args.out, merge(args.merge))
+        print(table(json.loads(args.out.read_text())))
+        return 0
     if args.episodes < 2:
         ap.error("--episodes must be at least 2 (standard errors need two)")
     res = run(args.settings, args.planners, args.episodes, resolve_budget(args.budget), args.out,

@@ -50,7 +50,7 @@ class TransformerConfig:
     d_model: int = 64
     n_layers: int = 2
     n_heads: int = 4
-    dropout: float = 0.1
+    dropout: float = 0.0          # > 0 sends CPU attention down a path five times slower
     batch_size: int = 32
     lr: float = 1e-3
     lr_warmup: int = 200

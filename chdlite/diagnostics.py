@@ -85,7 +85,8 @@ def cond_reliance(planner, levels=None, n: int = 256, seed: int = 0) -> dict:
         pair = lambda x: torch.cat([x[:, 0, :STATE_DIM], x[:, -1, :STATE_DIM]], -1)
         noise = torch.randn(n, 2 * STATE_DIM, generator=g)
         pa, pb = (d.q_sample(pair(x), tt - 1, noise=noise) for x in (xa, xb))
-        x0_of = lambda cond: d.p_mean_variance(planner.ll(x_t, tt, cond), x_t, tt).x0[:, -1, :2]
+        x0_of = lambda pairs: d.p_mean_variance(planner.ll(x_t, tt, *planner.ll_cond_from_pairs(pairs)),
+                                                x_t, tt).x0[:, -1, :2]
         e_a, e_b = xa[:, -1, :2], xb[:, -1, :2]
         e_hat = x0_of(pb)
         v = e_b - e_a
@@ -124,7 +125,8 @@ def subgoal_adherence(planner, n: int = 64, seed: int = 0, chain: str = "clean")
     x = cond_x(torch.randn(n * N, h, TRANSITION_DIM, generator=g))
     for t in range(d.T, 0, -1):
         tt = torch.full((n * N,), t)
-        post = d.p_mean_variance(planner.ll(x, tt, subgoal_pairs(cond_g(levels[t - 1]))), x, tt)
+        pairs = subgoal_pairs(cond_g(levels[t - 1]))
+        post = d.p_mean_variance(planner.ll(x, tt, *planner.ll_cond_from_pairs(pairs)), x, tt)
         x = cond_x(d.add_noise(post.mean, post.log_var, tt, generator=g))
     xs = torch.as_tensor(planner.normalizer.unnormalize(x.reshape(n, N, h, TRANSITION_DIM).numpy()))
     sub = torch.as_tensor(planner.domain.states.unnormalize(g0.numpy()))

@@ -358,6 +358,12 @@ def test_cond_diagnostics_need_the_cond_ll_and_measure_it(cache):
     default = chdlite.train(chdlite.configs.get("chd-umaze", **TINY), progress=False)
     with pytest.raises(ValueError, match="'cond' LL"):
         diagnostics.cond_reliance(default)
+    # an LL trained with condition dropout (classifier-free guidance) reads the pair and a flag
+    cfg_ll = chdlite.train(chdlite.configs.get("chd-umaze", **TINY, ll_subgoal_input="cond",
+                                               ll_cond_dropout=0.2), progress=False)
+    assert cfg_ll.ll_cond_from_pairs(torch.zeros(3, 8))[0].shape == (3, 9)
+    assert np.all(np.isfinite(diagnostics.cond_reliance(cfg_ll, levels=[1], n=8)["alpha"]))
+    assert diagnostics.subgoal_adherence(cfg_ll, n=2)["end_error"].shape == (2, K - 2)
 
 
 def test_hierarchical_snapshots_give_earlier_planners(cache):

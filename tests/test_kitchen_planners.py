@@ -69,3 +69,22 @@ def test_single_problems_repeat_often_multi_rarely():
     tests = lambda task: R.test_problems(task, 60)
     assert np.mean([p in seen_single for p in tests("single")]) > 0.2
     assert np.mean([p in seen_multi for p in tests("multi")]) < 0.05
+
+
+def test_merge_joins_disjoint_settings_and_refuses_mismatches(tmp_path):
+    import json
+    base = {"schema": R.SCHEMA, "budget": "default", "episodes": 5, "test_seed": R.TEST_SEED, "commit": "abc",
+            "dirty": False, "command": ["python -m chdlite.kitchen_results", "--settings", "x"]}
+    a = dict(base, settings={"hard-single": {"planners": {}}})
+    b = dict(base, settings={"easy-single": {"planners": {}}})
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(a))
+    pb.write_text(json.dumps(b))
+    merged = R.merge([pa, pb])
+    assert list(merged["settings"]) == ["easy-single", "hard-single"] and len(merged["command"]) == 2
+    pb.write_text(json.dumps(dict(b, budget="full")))
+    with pytest.raises(ValueError, match="differ in 'budget'"):
+        R.merge([pa, pb])
+    pb.write_text(json.dumps(a))
+    with pytest.raises(ValueError, match="more than one file"):
+        R.merge([pa, pb])

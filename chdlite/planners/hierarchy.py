@@ -303,7 +303,15 @@ class HierPlanner:
         trained with ``ll_cond_dropout``), else ``()``."""
         if not self.cfg.ll_cond_vector:
             return ()
-        pairs = subgoal_pairs(tau_g)
+        return self.ll_cond_from_pairs(subgoal_pairs(tau_g))
+
+    def ll_cond_from_pairs(self, pairs: Tensor) -> tuple:
+        """The LL's extra inputs for given subgoal pairs [M, 8]: ``(pairs,)``, with the presence
+        flag appended ([M, 9]) for an LL trained with ``ll_cond_dropout``; ``()`` without a cond
+        vector. Diagnostics that build their own pairs go through here, so that they feed an LL
+        the width it was trained on."""
+        if not self.cfg.ll_cond_vector:
+            return ()
         if self.cfg.ll_cond_dropout > 0:
             pairs = torch.cat([pairs, torch.ones_like(pairs[:, :1])], dim=-1)
         return (pairs,)

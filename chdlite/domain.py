@@ -1,4 +1,7 @@
-"""The maze domain: what a planner needs to know about the world it plans in, and nothing else.
+"""The domains of a planner: what it needs to know about the world it plans in, and nothing else.
+
+:class:`MazeDomain` serves today's planners; :class:`KitchenDomain` (end of the file) is the
+kitchen's counterpart in analog bits, for the planners on tokens that come next (issue 9).
 
 Every planner (Diffuser, JDM, BHD, CHD) works on normalised tensors and asks its domain three
 things: the row layout (:data:`STATE_DIM`, :data:`TRANSITION_DIM`), how a plan request becomes
@@ -93,3 +96,97 @@ class MazeDomain:
     def decode_states(self, states: torch.Tensor) -> np.ndarray:
         """Normalised states [..., 4] (e.g. subgoals) -> env units."""
         return self.states.unnormalize(states.detach().cpu().numpy())
+
+
+# ---------------------------------------------------------------- the kitchen
+class KitchenDomain:
+    """The toy kitchen as a planner sees it: analog bits in, token plans out.
+
+    Rows: an HL row is one state, 14 (object, value) token pairs as 8 analog bits each
+    (:data:`KITCHEN_STATE_DIM` = 224 values); an LL or flat row is one action, 2 tokens
+    (:data:`KITCHEN_ACTION_DIM` = 16). The object half of every state row is the same in every
+    state, so :attr:`constant_state_bits` lets a planner inpaint it. Unlike the maze's segments,
+    a kitchen segment holds actions only, so its subgoal pair reaches the LL as a cond vector
+    (the paper's ε_θx(g, τ^x, t), App. D.1), never by inpainting.
+
+    ========================  ================  ==========================================
+    Method                    Shape             Description
+    ========================  ================  ==========================================
+    ``endpoints``             Problem           -> (s0 [1, 224], sg [1, 224]) float32 bits
+    ``decode_actions``        [..., L, 16]      -> token ids [..., L, 2] (thresholded)
+    ``decode_states``         [..., 224]        -> token ids [..., 14, 2]
+    ``segment_reward``        see below         -> -(actions to reach the subgoal), or -(h + 1)
+    ========================  ================  ==========================================
+    """
+
+    def __init__(self, difficulty: str):
+        from chdlite.envs.kitchen import SETTINGS
+        if difficulty not in SETTINGS:
+            raise ValueError(f"difficulty must be one of {list(SETTINGS)}, got {difficulty!r}")
+        self.difficulty = difficulty
+        self.h = SETTINGS[difficulty]["ll_horizon"]
+        self.flat_horizon = SETTINGS[difficulty]["flat_horizon"]
+        self.state_dim, self.action_dim = KITCHEN_STATE_DIM, KITCHEN_ACTION_DIM
+        self.pair_dim = 2 * KITCHEN_STATE_DIM
+        self.constant_state_bits = _object_bit_mask()
+
+    def endpoints(self, problem, device="cpu") -> Tuple[torch.Tensor, torch.Tensor]:
+        """The analog bits of the problem's initial and terminal states, each [1, 224]."""
+        from chdlite.bits import to_bits
+        from chdlite.envs import kitchen_domain as kd
+        from chdlite.envs.kitchen import Problem
+        if not isinstance(problem, Problem):
+            raise ValueError(f"a kitchen plan request is a kitchen Problem, got {type(problem).__name__}")
+        rows = [to_bits(kd.state_tokens(np.asarray(s))).reshape(1, -1) for s in (problem.initial, problem.goal)]
+        return tuple(torch.as_tensor(r, dtype=torch.float32, device=device) for r in rows)
+
+    def decode_actions(self, x: torch.Tensor) -> np.ndarray:
+        """Action rows [..., L, 16] -> token ids [..., L, 2]; any real vector decodes to some code."""
+        from chdlite.bits import from_bits
+        a = x.detach().cpu().numpy()
+        if a.shape[-1] != KITCHEN_ACTION_DIM:
+            raise ValueError(f"kitchen action rows have {KITCHEN_ACTION_DIM} values, got shape {list(a.shape)}")
+        return from_bits(a.reshape(*a.shape[:-1], 2, 8))
+
+    def decode_states(self, x: torch.Tensor) -> np.ndarray:
+        """State rows [..., 224] -> token ids [..., 14, 2] (they need not form a valid state)."""
+        from chdlite.bits import from_bits
+        a = x.detach().cpu().numpy()
+        if a.shape[-1] != KITCHEN_STATE_DIM:
+            raise ValueError(f"kitchen state rows have {KITCHEN_STATE_DIM} values, got shape {list(a.shape)}")
+        return from_bits(a.reshape(*a.shape[:-1], 14, 2, 8))
+
+    def segment_reward(self, start_tokens, subgoal_tokens, action_tokens) -> float:
+        """App. D.4's segment reward, from the simulator: ``-k`` if executing the segment's
+        actions from its start state reaches the subgoal state after ``k`` actions (the first
+        time it does), else ``-(h + 1)``, worse than any segment that arrives. A start or
+        subgoal that is not a valid state, an infeasible action or a [PAD] before arriving all
+        count as not arriving."""
+        from chdlite.envs import kitchen_domain as kd
+        try:
+            s = kd.tokens_to_state(start_tokens)
+            goal = kd.tokens_to_state(subgoal_tokens)
+        except ValueError:
+            return -(self.h + 1.0)
+        if np.array_equal(s, goal):
+            return 0.0
+        for k, a in enumerate(np.asarray(action_tokens)[: self.h], start=1):
+            if int(a[0]) == kd.PAD_ID:
+                break
+            s, why = kd.apply(s, *kd.decode_action(a))
+            if why is not None:
+                break
+            if np.array_equal(s, goal):
+                return -float(k)
+        return -(self.h + 1.0)
+
+
+KITCHEN_STATE_DIM = 14 * 2 * 8
+KITCHEN_ACTION_DIM = 2 * 8
+
+
+def _object_bit_mask() -> torch.Tensor:
+    """[224] bool, True at the bits of the object tokens (the first token of each state row)."""
+    m = torch.zeros(14, 2, 8, dtype=torch.bool)
+    m[:, 0] = True
+    return m.reshape(-1)

@@ -79,3 +79,33 @@ def test_normalized_cumulative_steps():
     partial[:3] = -1
     out = E.normalized_cumulative_steps(partial, opt.finished)
     assert np.isnan(out[7:]).all() and np.isfinite(out[:7]).all()
+
+
+def test_kitchen_domain_bits_and_the_segment_reward(data):
+    import torch
+    from chdlite.domain import KitchenDomain
+    dom = KitchenDomain("medium")
+    s0, sg = dom.endpoints(data.demos[0].problem)
+    assert s0.shape == sg.shape == (1, 224) and dom.constant_state_bits.sum() == 112
+    assert torch.equal(s0[0, dom.constant_state_bits], sg[0, dom.constant_state_bits])   # object names agree
+    assert np.array_equal(dom.decode_states(sg)[0], kd.state_tokens(np.array(data.demos[0].problem.goal)))
+    bits_ll = torch.as_tensor(data.ll_bits()[:10])
+    assert np.array_equal(dom.decode_actions(bits_ll), data.ll_tokens[0])
+    # a demonstration's segment earns minus its length; a wrong subgoal or an infeasible action the worst
+    for i in range(10):
+        r = dom.segment_reward(data.hl_tokens[0, i], data.hl_tokens[0, i + 1], data.ll_tokens[0, i])
+        assert r == -data.lengths[0, i]
+    worst = -(dom.h + 1)
+    assert dom.segment_reward(data.hl_tokens[0, 0], data.hl_tokens[0, 2], data.ll_tokens[0, 0]) == worst
+    bad = data.ll_tokens[0, 0].copy()
+    bad[0] = kd.action_tokens("Scoop", "Bowl")
+    assert dom.segment_reward(data.hl_tokens[0, 0], data.hl_tokens[0, 1], bad) == worst
+    broken = data.hl_tokens[0, 1].copy()
+    broken[kd.ROW_INDEX["Salt"], 1] = kd.TOKEN_ID["Stove"]                 # not a value of Salt
+    assert dom.segment_reward(data.hl_tokens[0, 0], broken, data.ll_tokens[0, 0]) == worst
+    with pytest.raises(ValueError, match="kitchen Problem"):
+        dom.endpoints((1, 2))
+    with pytest.raises(ValueError, match="16 values"):
+        dom.decode_actions(torch.zeros(3, 8))
+    with pytest.raises(ValueError, match="difficulty"):
+        KitchenDomain("extreme")

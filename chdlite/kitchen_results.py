@@ -21,7 +21,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -30,7 +30,8 @@ from chdlite.cache import atomic_write, cache_dir, plain
 from chdlite.configs import resolve_budget
 from chdlite.envs import kitchen_domain as kd
 from chdlite.envs.kitchen import SETTINGS, TASKS, Problem, sample_problem
-from chdlite.envs.kitchen_demos import demonstrate, optimal_plan
+from chdlite.envs.kitchen_demos import demonstrate
+from chdlite.envs.kitchen_optimal import optimal_plan
 from chdlite.kitchen_eval import execute, normalized_cumulative_steps
 from chdlite.paper import KITCHEN_RESULTS
 from chdlite.results import git_state, machine_info, paired_difference, write_json_atomic

@@ -10,6 +10,7 @@ import chdlite.envs  # noqa: F401  (registers the ids)
 from chdlite.bits import from_bits, to_bits
 from chdlite.envs import kitchen as K
 from chdlite.envs import kitchen_demos as D
+from chdlite.envs import kitchen_optimal as O
 from chdlite.envs import kitchen_domain as kd
 
 matplotlib.use("Agg")
@@ -203,12 +204,12 @@ def test_optimal_plan_finishes_everything_and_is_never_longer_than_a_demonstrati
     for k in range(3):
         rng = np.random.default_rng(k)
         p = K.sample_problem(rng, ("single", "multi")[k % 2])
-        plan = D.optimal_plan(p)
+        plan = O.optimal_plan(p)
         env = gym.make(K.ENV_IDS["easy"]).unwrapped
         env.reset(options={"problem": p})
         rewards = [env.step(kd.action_tokens(*a))[1] for a in plan]
         assert sum(rewards) == 10 and rewards[-1] > 0
-        assert D.lower_bound(p.initial, 0, p.goal) <= len(plan)
+        assert O.lower_bound(p.initial, 0, p.goal) <= len(plan)
         for difficulty in K.SETTINGS:
             assert len(plan) <= len(D.demonstrate(p, difficulty, np.random.default_rng(k)))
 
@@ -217,13 +218,13 @@ def test_lower_bound_is_consistent():
     """h(s) <= 1 + h(s') for every feasible action, and 0 once all ten are done: A* stays optimal."""
     bits = 1 << np.arange(10)
     for p, s, mask in _random_states(150, seed=7):
-        h = D.lower_bound(s, mask, p.goal)
+        h = O.lower_bound(s, mask, p.goal)
         for a in kd.grounded_actions():
             s2, why = kd.apply(s, *a)
             if why is None:
                 m2 = mask | int(np.dot(K.subtask_holds(s2, p.goal), bits))
-                assert h <= 1 + D.lower_bound(s2, m2, p.goal), (kd.state_text(s), a)
-    assert D.lower_bound(np.array(K.sample_problem(np.random.default_rng(0)).goal), 1023,
+                assert h <= 1 + O.lower_bound(s2, m2, p.goal), (kd.state_text(s), a)
+    assert O.lower_bound(np.array(K.sample_problem(np.random.default_rng(0)).goal), 1023,
                          K.sample_problem(np.random.default_rng(0)).goal) == 0
 
 

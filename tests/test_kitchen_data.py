@@ -7,6 +7,7 @@ from chdlite import kitchen_eval as E
 from chdlite.bits import from_bits
 from chdlite.envs import kitchen as K
 from chdlite.envs import kitchen_demos as D
+from chdlite.envs import kitchen_optimal as O
 from chdlite.envs import kitchen_domain as kd
 
 
@@ -72,7 +73,7 @@ def test_episode_cap_and_repetition_traps():
 
 def test_normalized_cumulative_steps():
     p = K.sample_problem(np.random.default_rng(1))
-    plan = D.optimal_plan(p)
+    plan = O.optimal_plan(p)
     opt = E.execute(p, np.array([kd.action_tokens(*a) for a in plan]), "easy")
     assert np.allclose(E.normalized_cumulative_steps(opt.finished, opt.finished), 1.0)
     partial = opt.finished.copy()

@@ -21,7 +21,7 @@ the chapter. (A PDDL file and the ``pddl`` parser were the alternative; that pac
 """
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 

@@ -22,7 +22,6 @@ Method            Shape            Meaning
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import List
 

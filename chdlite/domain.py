@@ -19,7 +19,12 @@ import numpy as np
 import torch
 
 from chdlite import data as data_lib
+from chdlite.bits import N_BITS, from_bits, to_bits
+from chdlite.envs import kitchen_domain as kd
+from chdlite.envs.kitchen import SETTINGS, Problem
 from chdlite.envs.maps import MazeLayout, get_layout
+from chdlite.kitchen_data import ACTION_VALUES as KITCHEN_ACTION_DIM
+from chdlite.kitchen_data import STATE_VALUES as KITCHEN_STATE_DIM
 from chdlite.planners.base import check_plan_inputs
 
 STATE_DIM, ACTION_DIM = 4, 2
@@ -120,7 +125,6 @@ class KitchenDomain:
     """
 
     def __init__(self, difficulty: str):
-        from chdlite.envs.kitchen import SETTINGS
         if difficulty not in SETTINGS:
             raise ValueError(f"difficulty must be one of {list(SETTINGS)}, got {difficulty!r}")
         self.difficulty = difficulty
@@ -132,9 +136,6 @@ class KitchenDomain:
 
     def endpoints(self, problem, device="cpu") -> Tuple[torch.Tensor, torch.Tensor]:
         """The analog bits of the problem's initial and terminal states, each [1, 224]."""
-        from chdlite.bits import to_bits
-        from chdlite.envs import kitchen_domain as kd
-        from chdlite.envs.kitchen import Problem
         if not isinstance(problem, Problem):
             raise ValueError(f"a kitchen plan request is a kitchen Problem, got {type(problem).__name__}")
         rows = [to_bits(kd.state_tokens(np.asarray(s))).reshape(1, -1) for s in (problem.initial, problem.goal)]
@@ -142,19 +143,17 @@ class KitchenDomain:
 
     def decode_actions(self, x: torch.Tensor) -> np.ndarray:
         """Action rows [..., L, 16] -> token ids [..., L, 2]; any real vector decodes to some code."""
-        from chdlite.bits import from_bits
         a = x.detach().cpu().numpy()
         if a.shape[-1] != KITCHEN_ACTION_DIM:
             raise ValueError(f"kitchen action rows have {KITCHEN_ACTION_DIM} values, got shape {list(a.shape)}")
-        return from_bits(a.reshape(*a.shape[:-1], 2, 8))
+        return from_bits(a.reshape(*a.shape[:-1], 2, N_BITS))
 
     def decode_states(self, x: torch.Tensor) -> np.ndarray:
         """State rows [..., 224] -> token ids [..., 14, 2] (they need not form a valid state)."""
-        from chdlite.bits import from_bits
         a = x.detach().cpu().numpy()
         if a.shape[-1] != KITCHEN_STATE_DIM:
             raise ValueError(f"kitchen state rows have {KITCHEN_STATE_DIM} values, got shape {list(a.shape)}")
-        return from_bits(a.reshape(*a.shape[:-1], 14, 2, 8))
+        return from_bits(a.reshape(*a.shape[:-1], kd.N_ROWS, 2, N_BITS))
 
     def segment_reward(self, start_tokens, subgoal_tokens, action_tokens) -> float:
         """App. D.4's segment reward, from the simulator: ``-k`` if executing the segment's
@@ -162,7 +161,6 @@ class KitchenDomain:
         time it does), else ``-(h + 1)``, worse than any segment that arrives. A start or
         subgoal that is not a valid state, an infeasible action or a [PAD] before arriving all
         count as not arriving."""
-        from chdlite.envs import kitchen_domain as kd
         try:
             s = kd.tokens_to_state(start_tokens)
             goal = kd.tokens_to_state(subgoal_tokens)
@@ -181,12 +179,8 @@ class KitchenDomain:
         return -(self.h + 1.0)
 
 
-KITCHEN_STATE_DIM = 14 * 2 * 8
-KITCHEN_ACTION_DIM = 2 * 8
-
-
 def _object_bit_mask() -> torch.Tensor:
     """[224] bool, True at the bits of the object tokens (the first token of each state row)."""
-    m = torch.zeros(14, 2, 8, dtype=torch.bool)
+    m = torch.zeros(kd.N_ROWS, 2, N_BITS, dtype=torch.bool)
     m[:, 0] = True
     return m.reshape(-1)

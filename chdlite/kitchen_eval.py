@@ -14,7 +14,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from chdlite.envs import kitchen_domain as kd
-from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, Problem, subtask_holds
+from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, Problem, run_actions
 
 END_IDS = (kd.TOKEN_ID["[PAD]"], kd.TOKEN_ID["[EOS]"])
 
@@ -61,22 +61,14 @@ def execute(problem: Problem, plan_tokens, difficulty: str) -> Execution:
     a = np.asarray(plan_tokens)
     if a.ndim != 2 or a.shape[1] != 2 or not np.issubdtype(a.dtype, np.integer):
         raise ValueError(f"a plan is integer token ids of shape [L, 2], got {a.dtype} {list(a.shape)}")
-    cap = SETTINGS[difficulty]["episode_steps"]
-    s = np.array(problem.initial, dtype=np.int64)
-    finished = np.full(N_SUBGOALS, -1)
-    words, why, t = [], None, 0
-    for row in a[:cap]:
+    words = []
+    for row in a[: SETTINGS[difficulty]["episode_steps"]]:
         if int(row[0]) in END_IDS:
             break
-        motion, target = kd.decode_action(row)
-        s2, why = kd.apply(s, motion, target)
-        if why is not None:
-            break
-        s, t = s2, t + 1
-        words.append((motion, target))
-        new = subtask_holds(s, problem.goal) & (finished < 0)
-        finished[new] = t
-    return Execution(finished, t, why, repetition_trap(words), s)
+        words.append(kd.decode_action(row))
+    states, finished, stopped_at, why = run_actions(problem, words)
+    executed = len(states) - 1
+    return Execution(finished, executed, why, repetition_trap(words[:executed]), states[-1])
 
 
 def normalized_cumulative_steps(finished: np.ndarray, optimal_finished: np.ndarray) -> np.ndarray:

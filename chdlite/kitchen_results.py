@@ -20,6 +20,7 @@ import json
 import math
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import List, Optional, Sequence
 
@@ -95,10 +96,13 @@ def score(problems: Sequence[Problem], plans: Sequence[np.ndarray], difficulty: 
 
 
 def _top(reasons, k: int = 5) -> list:
-    values, counts = np.unique(np.array(reasons, dtype=object).astype(str), return_counts=True) \
-        if reasons else (np.array([]), np.array([]))
-    order = np.argsort(-counts)[:k]
-    return [[str(values[i]), int(counts[i])] for i in order]
+    return [[why, n] for why, n in Counter(reasons).most_common(k)]
+
+
+def optimal_executions(problems: Sequence[Problem], difficulty: str) -> list:
+    """The (cached) A* plan of each problem, executed: the references of Fig. 5's normalisation."""
+    return [execute(p, np.array([kd.action_tokens(*a) for a in cached_optimal_plan(p)]), difficulty)
+            for p in problems]
 
 
 def train_planner(name: str, difficulty: str, task: str, budget: str, progress: bool):
@@ -126,8 +130,7 @@ def run(settings: Sequence[str], planners: Sequence[str], episodes: int, budget:
         difficulty, task = name.split("-")
         entry = results["settings"].setdefault(name, {"difficulty": difficulty, "task": task, "planners": {}})
         problems = test_problems(task, episodes)
-        optimal_tokens = [np.array([kd.action_tokens(*a) for a in cached_optimal_plan(p)]) for p in problems]
-        optimal = [execute(p, a, difficulty) for p, a in zip(problems, optimal_tokens)]
+        optimal = optimal_executions(problems, difficulty)
         entry["optimal_length"] = [int(o.executed) for o in optimal]
         demos = [demonstrate(p, difficulty, np.random.default_rng(TEST_SEED + k)) for k, p in enumerate(problems)]
         entry["demonstrator"] = score(problems, [d.actions for d in demos], difficulty, optimal)

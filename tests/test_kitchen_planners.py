@@ -1,5 +1,4 @@
 """The kitchen's Transformer baseline and its results command, on tiny settings."""
-import dataclasses
 
 import numpy as np
 import pytest
@@ -9,7 +8,6 @@ from chdlite import kitchen_results as R
 from chdlite.envs import kitchen as K
 from chdlite.envs import kitchen_domain as kd
 from chdlite.envs.kitchen_demos import demonstrate
-from chdlite.kitchen_eval import execute
 from chdlite.planners import transformer as T
 
 TINY = T.TransformerConfig(n_demos=12, d_model=32, n_layers=1, n_heads=2, batch_size=4, train_steps=20,
@@ -52,8 +50,7 @@ def test_config_refuses_bad_settings():
 def test_score_of_references_and_seed_ranges():
     problems = R.test_problems("multi", 4)
     assert R.TRAIN_SEEDS <= R.VAL_SEED < R.TEST_SEED
-    optimal = [execute(p, np.array([kd.action_tokens(*a) for a in R.cached_optimal_plan(p)]), "easy")
-               for p in problems]
+    optimal = R.optimal_executions(problems, "easy")
     assert all(o.completed == 10 for o in optimal)
     demos = [demonstrate(p, "easy", np.random.default_rng(k)) for k, p in enumerate(problems)]
     s = R.score(problems, [d.actions for d in demos], "easy", optimal)

@@ -13,7 +13,7 @@ switches to random terminal states.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
+from typing import Dict, NamedTuple, Optional, Tuple
 
 import gymnasium as gym
 import numpy as np
@@ -61,6 +61,31 @@ def subtask_holds(state, goal) -> np.ndarray:
     return out
 
 
+class Replay(NamedTuple):
+    """What :func:`run_actions` did: the states passed through [k + 1, 14], the action count at
+    which each sub-task finished ([10], -1: never), the index of the infeasible action that
+    stopped it (-1: none) and its reason (None: none)."""
+    states: np.ndarray
+    finished: np.ndarray
+    stopped_at: int
+    reason: Optional[str]
+
+
+def run_actions(problem: "Problem", actions) -> Replay:
+    """Execute (motion, target) word pairs from the problem's initial state until the first
+    infeasible one; each sub-task finishes the first time its condition holds (counts once).
+    The one replay loop of the kitchen: demonstrations, their checks and plan scoring use it."""
+    s = np.array(problem.initial, dtype=np.int64)
+    states, finished = [s], np.full(len(SUBTASKS), -1)
+    for i, (motion, target) in enumerate(actions):
+        s, why = kd.apply(s, motion, target)
+        if why is not None:
+            return Replay(np.array(states), finished, i, why)
+        states.append(s)
+        finished[subtask_holds(s, problem.goal) & (finished < 0)] = i + 1
+    return Replay(np.array(states), finished, -1, None)
+
+
 @dataclass(frozen=True)
 class Problem:
     """An initial state and the terminal state the meal must end in (value indices [14] each)."""
@@ -70,13 +95,15 @@ class Problem:
     def __post_init__(self):
         for name in ("initial", "goal"):
             kd.check_state(np.asarray(getattr(self, name)))
-        if subtask_holds(self.initial, self.goal).any():
-            done = [SUBTASK_NAMES[k] for k in np.flatnonzero(subtask_holds(self.initial, self.goal))]
+        at_start = subtask_holds(self.initial, self.goal)
+        if at_start.any():
+            done = [SUBTASK_NAMES[k] for k in np.flatnonzero(at_start)]
             raise ValueError(f"the initial state already completes {done}; every sub-task must need work")
         lasting = np.ones(len(SUBTASKS), dtype=bool)
         lasting[SUBTASK_NAMES.index("chicken in pot")] = False     # a stage the meal passes through
-        if not subtask_holds(self.goal, self.goal)[lasting].all():
-            missing = [SUBTASK_NAMES[k] for k in np.flatnonzero(~subtask_holds(self.goal, self.goal) & lasting)]
+        missing_at_end = ~subtask_holds(self.goal, self.goal) & lasting
+        if missing_at_end.any():
+            missing = [SUBTASK_NAMES[k] for k in np.flatnonzero(missing_at_end)]
             raise ValueError(f"the terminal state does not complete {missing}")
 
 

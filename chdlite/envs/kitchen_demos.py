@@ -29,7 +29,7 @@ from typing import List, Tuple
 import numpy as np
 
 from chdlite.envs import kitchen_domain as kd
-from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, Problem, sample_problem, subtask_holds
+from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, Problem, run_actions, sample_problem, subtask_holds
 
 # sub-task index -> the sub-tasks that must be finished before its routine runs
 _AFTER = {0: (), 1: (0,), 2: (1,), 3: (1,), 4: (), 5: (), 6: (0, 1, 4), 7: (), 8: (6,), 9: (2, 3, 6, 7, 8)}
@@ -174,20 +174,6 @@ def _redundant(state, rng) -> List[Tuple[str, str]]:
     return [("Pick", obj), ("Place", other), ("Pick", obj), ("Place", back)]
 
 
-def _run(problem: Problem, actions) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Replay; returns (states [L+1, 14], finished [10] (-1 if not), first infeasible index or -1)."""
-    s = np.array(problem.initial, dtype=np.int64)
-    states, finished = [s], np.full(N_SUBGOALS, -1)
-    for i, (m, t) in enumerate(actions):
-        s, why = kd.apply(s, m, t)
-        if why is not None:
-            return np.array(states), finished, np.array(i)
-        states.append(s)
-        new = subtask_holds(s, problem.goal) & (finished < 0)
-        finished[new] = i + 1
-    return np.array(states), finished, np.array(-1)
-
-
 def demonstrate(problem: Problem, difficulty: str, rng: np.random.Generator) -> Demonstration:
     """One scripted, padded-out demonstration of ``problem`` (see the module docstring)."""
     if difficulty not in SETTINGS:
@@ -202,7 +188,7 @@ def demonstrate(problem: Problem, difficulty: str, rng: np.random.Generator) -> 
         done[k] = True
         done |= _finished_so_far(problem, r.actions)
     base = r.actions
-    states, finished, bad = _run(problem, base)
+    states, finished, bad, _ = run_actions(problem, base)
     if bad >= 0 or (finished < 0).any() or not np.array_equal(states[-1], problem.goal):
         raise RuntimeError("demonstration script bug: the scripted plan does not reach the terminal state")
     cap, p = SETTINGS[difficulty]["ll_horizon"], SETTINGS[difficulty]["redundancy"]
@@ -226,7 +212,7 @@ def demonstrate(problem: Problem, difficulty: str, rng: np.random.Generator) -> 
                     total += len(extra)
                     last = extra
         out.append(act)
-    states, finished, bad = _run(problem, out)
+    states, finished, bad, _ = run_actions(problem, out)
     if bad >= 0 or not np.array_equal(states[-1], problem.goal):
         raise RuntimeError("demonstration script bug: a redundant behaviour changed the demonstration's outcome")
     ids = np.array([kd.action_tokens(m, t) for m, t in out], dtype=np.int64)
@@ -244,7 +230,7 @@ def _changes_nothing(state, actions, goal, finished_before) -> bool:
 
 
 def _finished_so_far(problem, actions) -> np.ndarray:
-    return _run(problem, actions)[1] >= 0
+    return run_actions(problem, actions).finished >= 0
 
 
 def demonstrations(difficulty: str, task: str, n: int, seed: int) -> List[Demonstration]:
@@ -263,7 +249,7 @@ def replay(demo: Demonstration) -> np.ndarray:
 
     Raises ValueError if an action is infeasible or it does not end in the terminal state."""
     actions = [kd.decode_action(a) for a in demo.actions]
-    states, finished, bad = _run(demo.problem, actions)
+    states, finished, bad, _ = run_actions(demo.problem, actions)
     if bad >= 0:
         raise ValueError(f"action {int(bad)} {actions[int(bad)]} is infeasible")
     if not np.array_equal(states[-1], demo.problem.goal):

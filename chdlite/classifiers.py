@@ -23,9 +23,9 @@ import torch
 from torch import nn
 
 from chdlite.diffusion import GaussianDiffusion
-from chdlite.domain import PAIR_DIM, STATE_DIM, TRANSITION_DIM
-from chdlite.hierarchical_data import (HierData, plan_endpoint_condition, subgoal_condition, subgoal_pairs)
-from chdlite import data as data_lib
+from chdlite.domain import layout_for
+from chdlite.hierarchical_data import (HierData, hier_data, plan_endpoint_condition, subgoal_condition,
+                                       subgoal_pairs)
 from chdlite.nets import MLPValue, ValueNet
 from chdlite.training import cached, fit, seed_everything
 
@@ -42,14 +42,15 @@ def reward_scale(cfg) -> float:
 
 def build_classifier(cfg, mode: str) -> nn.Module:
     """The classifier network of a mode (see the module docstring for the shapes)."""
+    lay = layout_for(cfg)
     if mode == "hl":
-        return MLPValue(cfg.n_subgoals, STATE_DIM, hidden=cfg.cls_hidden, depth=2)
+        return MLPValue(cfg.n_subgoals, lay.state_dim, hidden=cfg.cls_hidden, depth=2)
     if mode == "segment":
-        cond_dim = PAIR_DIM + (STATE_DIM if cfg.cls_goal_input else 0)
-        return ValueNet(cfg.h, TRANSITION_DIM, dim=cfg.cls_dim, dim_mults=cfg.cls_dim_mults, cond_dim=cond_dim)
+        cond_dim = lay.pair_dim + (lay.state_dim if cfg.cls_goal_input else 0)
+        return ValueNet(cfg.h, lay.row_dim, dim=cfg.cls_dim, dim_mults=cfg.cls_dim_mults, cond_dim=cond_dim)
     if mode == "trajectory":
-        return ValueNet(cfg.n_segments * cfg.h, TRANSITION_DIM, dim=cfg.cls_dim, dim_mults=cfg.cls_dim_mults,
-                        cond_dim=cfg.n_subgoals * STATE_DIM)
+        return ValueNet(cfg.n_segments * cfg.h, lay.row_dim, dim=cfg.cls_dim, dim_mults=cfg.cls_dim_mults,
+                        cond_dim=cfg.n_subgoals * lay.state_dim)
     raise ValueError(f"no classifier network for mode {mode!r}; choose 'hl', 'segment' or 'trajectory'")
 
 
@@ -59,7 +60,7 @@ def segment_classifier_cond(tau_g: Tensor, goal_input: bool) -> Tensor:
     pairs = subgoal_pairs(tau_g)
     if not goal_input:
         return pairs
-    goal = tau_g[:, -1:].expand(-1, tau_g.shape[1] - 1, -1).reshape(-1, STATE_DIM)
+    goal = tau_g[:, -1:].expand(-1, tau_g.shape[1] - 1, -1).reshape(-1, tau_g.shape[-1])
     return torch.cat([pairs, goal], dim=-1)
 
 
@@ -77,7 +78,7 @@ def coupled_log_p(net: nn.Module, mode: str, cfg, tau_g: Tensor, tau_x: Tensor, 
         v = net(tau_x, t, segment_classifier_cond(tau_g, cfg.cls_goal_input))
         return unit * v.reshape(-1, cfg.n_segments).sum(1)
     if mode == "trajectory":
-        x = tau_x.reshape(-1, cfg.n_segments * cfg.h, TRANSITION_DIM)
+        x = tau_x.reshape(-1, cfg.n_segments * cfg.h, tau_x.shape[-1])
         t = torch.full((x.shape[0],), s, dtype=torch.long, device=x.device)
         return unit * net(x, t, tau_g.flatten(1))
     raise ValueError(f"coupled_log_p reads the 'segment' or 'trajectory' classifier, got {mode!r}")
@@ -118,18 +119,17 @@ def noisy_classifier_inputs(cfg, d: GaussianDiffusion, hd: HierData, B: int, g: 
     # BHD's HL value is the window's return, steps before the goal (App. B), whatever the
     # segment classifier's reward
     R = torch.as_tensor(hd.rewards(s, "goal" if mode == "hl" else None) * reward_scale(cfg))   # [B, N]
-    w = hd.windows(s)
-    g0 = w[:, hd.sub_index, :STATE_DIM]
-    cond_g = subgoal_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals)
+    lay = hd.layout
+    g0 = hd.subgoals(s)
+    cond_g = subgoal_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals, lay)
     g_t = cond_g(d.q_sample(g0, t, generator=g))
     if mode == "hl":
         return g_t, t, None, R.sum(1)
     if mode == "trajectory":
-        _, x0 = data_lib.hierarchical_split(w, cfg.n_subgoals, cfg.h)       # [B, N, h, 6]
-        x0 = x0.reshape(-1, cfg.h, TRANSITION_DIM)
-        cond_x = plan_endpoint_condition(g0[:, 0], g0[:, -1], cfg.n_segments, cfg.h)
+        x0 = hd.all_segments(s).reshape(-1, cfg.h, lay.row_dim)           # [B * N, h, D]
+        cond_x = plan_endpoint_condition(g0[:, 0], g0[:, -1], cfg.n_segments, cfg.h, lay)
         x_t = cond_x(d.q_sample(x0, t.repeat_interleave(cfg.n_segments), generator=g))
-        x_t = x_t.reshape(B, cfg.n_segments * cfg.h, TRANSITION_DIM)
+        x_t = x_t.reshape(B, cfg.n_segments * cfg.h, lay.row_dim)
         return x_t, t, g_t.flatten(1), R.sum(1)
     # segment: one random segment per window, its pair taken from the noisy subgoals g_t (the
     # start/goal entries clean, as inpainted); its own first/last states clean where it holds
@@ -140,7 +140,7 @@ def noisy_classifier_inputs(cfg, d: GaussianDiffusion, hd: HierData, B: int, g: 
     pairs = cond.reshape(B, cfg.n_segments, cond.shape[-1])[torch.arange(B), i]
     target = R[torch.arange(B), i]
     x_t = d.q_sample(x0, t, generator=g)
-    x_t = _clean_plan_endpoints(x_t, x0, i, cfg.n_segments)
+    x_t = _clean_plan_endpoints(x_t, x0, i, cfg.n_segments, lay)
     if cfg.cls_mismatch > 0:
         pairs, target = _mismatch_pairs(cfg, hd, s, i, cond, pairs, target, g)
     return x_t, t, pairs, target
@@ -155,33 +155,40 @@ def _mismatch_pairs(cfg, hd: HierData, s, i: Tensor, cond: Tensor, pairs: Tensor
     well a segment reaches the subgoal it is given, so its gradient can pull the LL's segment and
     the HL's subgoal towards each other; trained on matched pairs only, every segment reaches
     its subgoal and the pair carries no such signal."""
-    B, N = len(s), cfg.n_segments
+    B, N, P = len(s), cfg.n_segments, hd.layout.pair_dim
     swap = torch.rand(B, generator=g) < cfg.cls_mismatch
     other = torch.randint(0, B, (B,), generator=g)
     j = torch.randint(0, N, (B,), generator=g)
-    shown = cond.reshape(B, N, cond.shape[-1])[other, j, :PAIR_DIM]
-    # the shown subgoal in env units: window `other`'s clean subgoal j + 1
-    sub_raw = hd.raw[np.asarray(s)[other.numpy()] + (j.numpy() + 1) * (cfg.h - 1), :2]
-    r = data_lib.reward_to_subgoal(hd.raw_segments(s, i), sub_raw, cfg.reward_threshold, hd.pace)
+    shown = cond.reshape(B, N, cond.shape[-1])[other, j, :P]
+    # scored against the shown subgoal: window `other`'s clean subgoal j + 1 (only the swapped
+    # elements need it, and the kitchen's simulator is slow enough to skip the others)
+    r = np.zeros(B, dtype=np.float32)
+    if swap.any():
+        idx = torch.nonzero(swap).flatten()
+        r[idx.numpy()] = hd.mismatch_rewards(np.asarray(s)[idx.numpy()], i[idx],
+                                             torch.as_tensor(np.asarray(s)[other[idx].numpy()]), j[idx])
     mis_target = torch.as_tensor(r * reward_scale(cfg))
     pairs = pairs.clone()
-    pairs[swap, :PAIR_DIM] = shown[swap]
+    pairs[swap, :P] = shown[swap]
     return pairs, torch.where(swap, mis_target, target.float())
 
 
-def _clean_plan_endpoints(x_t: Tensor, x0: Tensor, i: Tensor, N: int) -> Tensor:
+def _clean_plan_endpoints(x_t: Tensor, x0: Tensor, i: Tensor, N: int, layout) -> Tensor:
     """Overwrite the state of index 0 in first segments (i == 0) and index h-1 in last segments
-    (i == N-1) with the clean values, as CHD's sampling inpaints the plan's start and goal."""
+    (i == N-1) with the clean values, as CHD's sampling inpaints the plan's start and goal
+    (nothing where rows hold no state)."""
+    if layout.row_states is None:
+        return x_t
     mask = torch.zeros_like(x_t, dtype=torch.bool)
-    mask[i == 0, 0, :STATE_DIM] = True
-    mask[i == N - 1, -1, :STATE_DIM] = True
+    mask[i == 0, 0, layout.row_states] = True
+    mask[i == N - 1, -1, layout.row_states] = True
     return torch.where(mask, x0, x_t)
 
 
 def _train_classifier(cfg, mode: str, progress: bool) -> dict:
     """L_Classifier (App. D.4): squared error between the network's output and the (scaled)
     reward of its segment / window, on noisy inputs."""
-    hd = HierData(cfg)
+    hd = hier_data(cfg)
     gen = seed_everything(cfg.seed + 1)
     net, d = build_classifier(cfg, mode), GaussianDiffusion.for_config(cfg)
 

@@ -1,15 +1,18 @@
 """The domains of a planner: what it needs to know about the world it plans in, and nothing else.
 
-:class:`MazeDomain` serves today's planners; :class:`KitchenDomain` (end of the file) is the
-kitchen's counterpart in analog bits, for the planners on tokens that come next (issue 9).
+:class:`MazeDomain` (normalised floats) and :class:`KitchenDomain` (analog bits of tokens, end of
+the file) answer the same questions, so Diffuser, BHD and CHD never ask which world they are in:
 
-Every planner (Diffuser, JDM, BHD, CHD) works on normalised tensors and asks its domain three
-things: the row layout (:data:`STATE_DIM`, :data:`TRANSITION_DIM`), how a plan request becomes
-normalised start and goal states (:meth:`MazeDomain.endpoints`, which refuses what cannot be
-planned), and how a normalised plan is read back in environment units (:meth:`MazeDomain.decode`,
-:meth:`MazeDomain.decode_states`). A second domain (the kitchen) supplies the same three.
+* ``layout``: the row widths (:class:`~chdlite.hierarchical_data.Layout`): an HL row is a state,
+  an LL row a maze transition ``(x, y, vx, vy, ax, ay)`` (a state is its first four) or a kitchen
+  action (no state in it);
+* ``endpoints(obs, goal)``: a plan request as start and goal rows (refusing what cannot be planned);
+* ``hl_condition(s0, sg, K)``: what the HL inpaints;
+* ``hier_plan(...)`` / ``flat_plan(...)``: a finished chain read back in the domain's own terms
+  (a :class:`~chdlite.planners.base.Plan` in env units, or a kitchen ``TokenPlan``).
 
-Rows of a trajectory are transitions ``(x, y, vx, vy, ax, ay)``; a state is the first four.
+:func:`for_config` picks the domain of a config. The JDM and the chapters' diagnostics are
+maze-only and use :data:`STATE_DIM` / :data:`TRANSITION_DIM` directly.
 """
 from __future__ import annotations
 
@@ -21,20 +24,30 @@ import torch
 from chdlite import data as data_lib
 from chdlite.bits import N_BITS, from_bits, to_bits
 from chdlite.envs import kitchen_domain as kd
-from chdlite.envs.kitchen import SETTINGS, Problem
+from chdlite.envs.kitchen import SETTINGS
 from chdlite.envs.maps import MazeLayout, get_layout
+from chdlite.hierarchical_data import MAZE, Layout, join_segments, subgoal_condition, transitions  # noqa: F401 (transitions: re-export)
 from chdlite.kitchen_data import ACTION_VALUES as KITCHEN_ACTION_DIM
 from chdlite.kitchen_data import STATE_VALUES as KITCHEN_STATE_DIM
-from chdlite.planners.base import check_plan_inputs
+from chdlite.kitchen_data import KitchenDataConfig, TokenPlan
+from chdlite.planners.base import Plan, check_plan_inputs
 
-STATE_DIM, ACTION_DIM = 4, 2
-TRANSITION_DIM = STATE_DIM + ACTION_DIM
-PAIR_DIM = 2 * STATE_DIM            # a segment's two endpoint states side by side
+STATE_DIM, ACTION_DIM = MAZE.state_dim, MAZE.row_dim - MAZE.state_dim
+TRANSITION_DIM = MAZE.row_dim
+PAIR_DIM = MAZE.pair_dim            # a segment's two endpoint states side by side
 
 
-def transitions(demos) -> np.ndarray:
-    """All demonstration steps as rows (x, y, vx, vy, ax, ay): [S, 6]."""
-    return np.concatenate([demos.observations, demos.actions], axis=1)
+def layout_for(cfg) -> Layout:
+    """The row layout of a config's domain (what the networks' widths are built from)."""
+    return kitchen_layout() if isinstance(cfg.data, KitchenDataConfig) else MAZE
+
+
+def for_config(cfg, normalizer: data_lib.Normalizer):
+    """The domain a config plans in: a :class:`KitchenDomain` for a ``KitchenDataConfig``, else a
+    :class:`MazeDomain` of ``cfg.data.maze`` with the model's normaliser."""
+    if isinstance(cfg.data, KitchenDataConfig):
+        return KitchenDomain(cfg.data.difficulty)
+    return MazeDomain(cfg.data.maze, normalizer)
 
 
 def state_normalizer(normalizer: data_lib.Normalizer) -> data_lib.Normalizer:
@@ -59,8 +72,10 @@ class MazeDomain:
     ================  ==============  =====================================================
     """
 
+    layout = MAZE
+
     def __init__(self, maze, normalizer: data_lib.Normalizer):
-        self.layout: MazeLayout = get_layout(maze)
+        self.maze: MazeLayout = get_layout(maze)
         if normalizer.dim != TRANSITION_DIM:
             raise ValueError(f"a maze planner's normaliser must cover {TRANSITION_DIM} dimensions "
                              f"(x, y, vx, vy, ax, ay), got {normalizer.dim}")
@@ -69,7 +84,7 @@ class MazeDomain:
 
     def check_position(self, xy: np.ndarray, what: str) -> None:
         """Raise ValueError naming ``xy`` if it lies outside the map or inside a wall cell."""
-        lay = self.layout
+        lay = self.maze
         x_half, y_half = lay.width / 2.0, lay.height / 2.0
         if not (-x_half <= xy[0] <= x_half and -y_half <= xy[1] <= y_half):
             raise ValueError(f"{what} {np.round(xy, 4).tolist()} lies outside the {lay.name} maze, whose "
@@ -102,6 +117,31 @@ class MazeDomain:
         """Normalised states [..., 4] (e.g. subgoals) -> env units."""
         return self.states.unnormalize(states.detach().cpu().numpy())
 
+    def hl_condition(self, s0: torch.Tensor, sg: torch.Tensor, K: int):
+        """The HL's inpainting: tau^g[:, 0] = s0 and tau^g[:, -1] = sg."""
+        return subgoal_condition(s0, sg, K, self.layout)
+
+    def hier_plan(self, tau_g: torch.Tensor, tau_x: torch.Tensor, n_segments: int, info: dict,
+                  frames_g=None, frames_x=None) -> Plan:
+        """A Plan in env units from tau^g_0 [1, K, 4] and tau^x_0 [N, h, 6] (and the chains'
+        frames, lists of those shapes, when given)."""
+        states, actions = self.decode(join_segments(tau_x, n_segments)[0])
+        h = tau_x.shape[1]
+        info = dict(info, subgoal_index=data_lib.subgoal_indices(tau_g.shape[1], h),
+                    segments=self.normalizer.unnormalize(tau_x.cpu().numpy()))      # [N, h, 6], unjoined
+        if frames_g is not None:
+            info["subgoal_frames"] = self.decode_states(torch.cat(frames_g))
+            joined = torch.cat([join_segments(f, n_segments) for f in frames_x])
+            info["frames"] = self.normalizer.unnormalize(joined.cpu().numpy())
+            info["segment_frames"] = self.normalizer.unnormalize(torch.stack(frames_x).cpu().numpy())
+        return Plan(states=states, actions=actions, subgoals=self.decode_states(tau_g[0]), info=info)
+
+    def flat_plan(self, x0: torch.Tensor, frames=None) -> Plan:
+        """A Plan in env units from a flat sample [H, 6] (and its chain [T+1, H, 6])."""
+        states, actions = self.decode(x0)
+        info = {} if frames is None else {"frames": self.normalizer.unnormalize(frames.cpu().numpy())}
+        return Plan(states=states, actions=actions, subgoals=None, info=info)
+
 
 # ---------------------------------------------------------------- the kitchen
 class KitchenDomain:
@@ -117,7 +157,7 @@ class KitchenDomain:
     ========================  ================  ==========================================
     Method                    Shape             Description
     ========================  ================  ==========================================
-    ``endpoints``             Problem           -> (s0 [1, 224], sg [1, 224]) float32 bits
+    ``endpoints``             2 states          -> (s0 [1, 224], sg [1, 224]) float32 bits
     ``decode_actions``        [..., L, 16]      -> token ids [..., L, 2] (thresholded)
     ``decode_states``         [..., 224]        -> token ids [..., 14, 2]
     ``segment_reward``        see below         -> -(actions to reach the subgoal), or -(h + 1)
@@ -133,13 +173,45 @@ class KitchenDomain:
         self.state_dim, self.action_dim = KITCHEN_STATE_DIM, KITCHEN_ACTION_DIM
         self.pair_dim = 2 * KITCHEN_STATE_DIM
         self.constant_state_bits = _object_bit_mask()
+        self.layout = kitchen_layout()
 
-    def endpoints(self, problem, device="cpu") -> Tuple[torch.Tensor, torch.Tensor]:
-        """The analog bits of the problem's initial and terminal states, each [1, 224]."""
-        if not isinstance(problem, Problem):
-            raise ValueError(f"a kitchen plan request is a kitchen Problem, got {type(problem).__name__}")
-        rows = [to_bits(kd.state_tokens(np.asarray(s))).reshape(1, -1) for s in (problem.initial, problem.goal)]
+    def endpoints(self, obs, goal, device="cpu") -> Tuple[torch.Tensor, torch.Tensor]:
+        """The analog bits of an initial state ``obs`` and a terminal state ``goal`` (domain
+        states, as in ``Problem.initial`` / ``Problem.goal``), each [1, 224]. A state that is not
+        valid is refused with the domain's reason."""
+        rows = []
+        for what, state in (("the initial state", obs), ("the goal state", goal)):
+            try:
+                rows.append(to_bits(kd.state_tokens(np.asarray(state))).reshape(1, -1))
+            except ValueError as e:
+                raise ValueError(f"{what} cannot be planned from: {e}") from e
         return tuple(torch.as_tensor(r, dtype=torch.float32, device=device) for r in rows)
+
+    def hl_condition(self, s0: torch.Tensor, sg: torch.Tensor, K: int):
+        """The HL's inpainting: the start and goal states, and the object tokens of every subgoal
+        (the same in every state: only the value tokens are planned)."""
+        return subgoal_condition(s0, sg, K, self.layout)
+
+    def hier_plan(self, tau_g: torch.Tensor, tau_x: torch.Tensor, n_segments: int, info: dict,
+                  frames_g=None, frames_x=None) -> TokenPlan:
+        """A TokenPlan from tau^g_0 [1, K, 224] and tau^x_0 [N, h, 16]: each segment's actions up to
+        its first [PAD], one segment after the other ([<= N h, 2]; the unpadded segments are in
+        ``info["segments"]`` [N, h, 2]), the subgoals' tokens [K, 14, 2]; with frames, the subgoal tokens
+        of every HL level (``subgoal_frames`` [T+1, K, 14, 2]) and the segments' action tokens
+        (``segment_frames`` [T+1, N, h, 2])."""
+        info = dict(info, segments=self.decode_actions(tau_x))
+        if frames_g is not None:
+            info["subgoal_frames"] = self.decode_states(torch.cat(frames_g))
+            info["segment_frames"] = self.decode_actions(torch.stack(frames_x))
+        # a segment's actions end at its first [PAD]: the rest pads it to the LL horizon
+        kept = [seg[: _first_pad(seg)] for seg in info["segments"]]
+        actions = np.concatenate(kept).astype(np.int64) if kept else np.zeros((0, 2), np.int64)
+        return TokenPlan(actions=actions, subgoals=self.decode_states(tau_g[0]), info=info)
+
+    def flat_plan(self, x0: torch.Tensor, frames=None) -> TokenPlan:
+        """A TokenPlan from a flat sample [H, 16] (and its chain [T+1, H, 16])."""
+        info = {} if frames is None else {"frames": self.decode_actions(frames)}
+        return TokenPlan(actions=self.decode_actions(x0), subgoals=None, info=info)
 
     def decode_actions(self, x: torch.Tensor) -> np.ndarray:
         """Action rows [..., L, 16] -> token ids [..., L, 2]; any real vector decodes to some code."""
@@ -177,6 +249,19 @@ class KitchenDomain:
             if np.array_equal(s, goal):
                 return -float(k)
         return -(self.h + 1.0)
+
+
+def _first_pad(segment: np.ndarray) -> int:
+    """The index of the first row whose motion slot is [PAD] (the segment's length), else its length."""
+    pads = np.flatnonzero(segment[:, 0] == kd.PAD_ID)
+    return int(pads[0]) if len(pads) else len(segment)
+
+
+def kitchen_layout() -> Layout:
+    """The kitchen's rows: a state is 224 bits (its object tokens known), an LL row one action of
+    16 bits, no state in it; segments follow each other without a shared row."""
+    return Layout(state_dim=KITCHEN_STATE_DIM, row_dim=KITCHEN_ACTION_DIM, row_states=None,
+                  shared_endpoints=False, known=_object_bit_mask())
 
 
 def _object_bit_mask() -> torch.Tensor:

@@ -18,10 +18,12 @@ Field               Shape               Meaning
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import List
+import functools
+from dataclasses import dataclass, field
+from typing import List, Optional
 
 import numpy as np
+import torch
 
 from chdlite.bits import N_BITS, to_bits
 from chdlite.envs import kitchen_domain as kd
@@ -93,6 +95,146 @@ def from_demonstrations(demos: List[Demonstration], difficulty: str, task: str) 
                        np.array(lengths, dtype=np.int64))
 
 
+@functools.lru_cache(maxsize=4)
 def kitchen_dataset(difficulty: str, task: str, n: int, seed: int) -> KitchenData:
-    """``n`` fresh demonstrations of one setting (problem k from ``default_rng(seed + k)``)."""
+    """``n`` demonstrations of one setting (problem k from ``default_rng(seed + k)``). Kept in
+    memory for the process (a planner's HL, LL and classifier train on the same ones, and 2000
+    take about ten seconds to script); treat the result as read-only."""
     return from_demonstrations(demonstrations(difficulty, task, n, seed), difficulty, task)
+
+
+# ----------------------------------------------------------------------------- for the diffusion planners
+@dataclass(frozen=True)
+class KitchenDataConfig:
+    """The demonstrations a kitchen diffusion planner trains on (the ``data`` field of its config,
+    in place of the maze's ``DataConfig``): ``n_demos`` problems ``default_rng(seed + k)``."""
+
+    difficulty: str = "easy"
+    task: str = "single"
+    n_demos: int = 2000
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.difficulty not in SETTINGS:
+            raise ValueError(f"difficulty must be one of {list(SETTINGS)}, got {self.difficulty!r}")
+        if self.task not in ("single", "multi"):
+            raise ValueError(f"task must be 'single' or 'multi', got {self.task!r}")
+        if isinstance(self.n_demos, bool) or not isinstance(self.n_demos, int) or self.n_demos < 1:
+            raise ValueError(f"n_demos must be a positive integer, got {self.n_demos!r}")
+
+    def hier_data(self, cfg) -> "KitchenHierData":
+        return KitchenHierData(cfg)
+
+    def flat_data(self, cfg) -> "KitchenFlatData":
+        return KitchenFlatData(cfg)
+
+
+@dataclass
+class TokenPlan:
+    """A kitchen plan: ``actions`` [L, 2] token ids (run by ``kitchen_eval.execute``),
+    ``subgoals`` [K, 14, 2] token ids for hierarchical planners (None for flat ones), ``info``."""
+
+    actions: np.ndarray
+    subgoals: Optional[np.ndarray] = None
+    info: dict = field(default_factory=dict)
+
+
+def identity_normalizer(dim: int):
+    """Analog bits already lie in {-1, 1}: a min-max normaliser over [-1, 1] leaves them as they
+    are (the checkpoints of every planner carry a normaliser; the kitchen's is this one)."""
+    from chdlite.data import Normalizer
+    return Normalizer(-np.ones(dim), np.ones(dim))
+
+
+class KitchenHierData:
+    """The kitchen demonstrations of a hierarchical config as the data source of BHD's and CHD's
+    trainers (the methods :class:`~chdlite.hierarchical_data.HierData` offers for the maze).
+
+    A "window" here is a whole demonstration, indexed by ``s``: its K = 11 subgoal states (the
+    start and the state at each sub-task completion) and its N = 10 padded action segments.
+
+    ================  =================  ===================================================
+    Attribute         Shape              Description
+    ================  =================  ===================================================
+    ``hl``            [n, 11, 224]       subgoal bits
+    ``ll``            [n, 10, h, 16]     segment bits (actions, then [PAD])
+    ``lengths``       [n, 10]            real actions per segment
+    ================  =================  ===================================================
+
+    Rewards are App. D.4's, from the simulator: a segment that reaches the subgoal it is given
+    after k actions earns -k (a demonstration's own segment: minus its length), one that does not
+    -(h + 1) (``KitchenDomain.segment_reward``).
+    """
+
+    def __init__(self, cfg):
+        from chdlite.domain import KitchenDomain, kitchen_layout
+        dc = cfg.data
+        self.cfg = cfg
+        self.domain = KitchenDomain(dc.difficulty)
+        self.layout = kitchen_layout()
+        if cfg.n_subgoals != N_SUBGOALS + 1 or cfg.h != self.domain.h:
+            raise ValueError(f"a kitchen {dc.difficulty} config plans K = {N_SUBGOALS + 1} subgoals and "
+                             f"h = {self.domain.h} actions per segment, got n_subgoals={cfg.n_subgoals}, h={cfg.h}")
+        self.data = kitchen_dataset(dc.difficulty, dc.task, dc.n_demos, dc.seed)
+        self.hl = torch.as_tensor(self.data.hl_bits(), dtype=torch.float32)
+        self.ll = torch.as_tensor(self.data.ll_bits(), dtype=torch.float32).reshape(
+            len(self.data.demos), N_SUBGOALS, self.domain.h, ACTION_VALUES)
+        self.lengths = self.data.lengths
+        self.normalizer = identity_normalizer(ACTION_VALUES)
+        self.K, self.h, self.N = cfg.n_subgoals, cfg.h, N_SUBGOALS
+
+    def draw_starts(self, B: int, g: torch.Generator) -> np.ndarray:
+        return torch.randint(0, len(self.data.demos), (B,), generator=g).numpy()
+
+    def subgoals(self, s: np.ndarray) -> torch.Tensor:
+        return self.hl[torch.as_tensor(s)]
+
+    def segments(self, s: np.ndarray, i: torch.Tensor) -> torch.Tensor:
+        return self.ll[torch.as_tensor(s), i]
+
+    def all_segments(self, s: np.ndarray) -> torch.Tensor:
+        return self.ll[torch.as_tensor(s)]
+
+    def segment_pairs(self, s: np.ndarray, i: torch.Tensor, x0: Optional[torch.Tensor] = None) -> torch.Tensor:
+        s = torch.as_tensor(s)
+        return torch.cat([self.hl[s, i], self.hl[s, i + 1]], dim=-1)
+
+    def any_segments_with_pairs(self, B: int, g: torch.Generator):
+        s = self.draw_starts(B, g)
+        i = torch.randint(0, self.N, (B,), generator=g)
+        return self.segments(s, i), self.segment_pairs(s, i)
+
+    def rewards(self, s: np.ndarray, target: Optional[str] = None) -> np.ndarray:
+        """[B, N] minus each segment's length (the kitchen has one segment reward, App. D.4's; a
+        demonstration's return is minus its length, so ``target`` changes nothing)."""
+        return -self.lengths[np.asarray(s)].astype(np.float32)
+
+    def mismatch_rewards(self, s: np.ndarray, i: torch.Tensor, other: torch.Tensor, j: torch.Tensor) -> np.ndarray:
+        """App. D.4's reward [B] of segment i of demonstration s executed from the start of segment
+        j of demonstration ``other`` towards that segment's subgoal (the simulator decides)."""
+        hl, ll = self.data.hl_tokens, self.data.ll_tokens
+        s, i, other, j = (np.asarray(v) for v in (s, i, other, j))
+        return np.array([self.domain.segment_reward(hl[o, jj], hl[o, jj + 1], ll[a, b])
+                         for a, b, o, jj in zip(s, i, other, j)], dtype=np.float32)
+
+
+class KitchenFlatData:
+    """The flat Diffuser's training data in the kitchen: each demonstration's whole action
+    sequence padded to the flat horizon [n, H, 16], with its initial and terminal state bits."""
+
+    def __init__(self, cfg):
+        dc = cfg.data
+        H = SETTINGS[dc.difficulty]["flat_horizon"]
+        if cfg.horizon != H:
+            raise ValueError(f"a kitchen {dc.difficulty} Diffuser plans the flat horizon {H}, got horizon={cfg.horizon}")
+        data = kitchen_dataset(dc.difficulty, dc.task, dc.n_demos, dc.seed)
+        self.x = torch.as_tensor(data.flat_bits(), dtype=torch.float32)
+        hl = data.hl_bits()
+        self.start = torch.as_tensor(hl[:, 0], dtype=torch.float32)
+        self.goal = torch.as_tensor(hl[:, -1], dtype=torch.float32)
+        self.normalizer = identity_normalizer(ACTION_VALUES)
+
+    def batch(self, B: int, g: torch.Generator):
+        """(x0 [B, H, 16], start [B, 224], goal [B, 224])."""
+        k = torch.randint(0, len(self.x), (B,), generator=g)
+        return self.x[k], self.start[k], self.goal[k]

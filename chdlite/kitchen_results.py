@@ -2,11 +2,15 @@
 
     python -m chdlite.kitchen_results --out results/kitchen-default.json
     python -m chdlite.kitchen_results --settings easy-single --planners transformer --episodes 50
+    python -m chdlite.kitchen_results --planners diffuser bhd chd --out results/kitchen-diffusion.json
 
 Seeds: a setting's demonstrations are problems ``default_rng(k)``, k < n_demos (at most
 :data:`TRAIN_SEEDS`); validation problems start at :data:`VAL_SEED` and test problems at
 :data:`TEST_SEED`, so no test problem was trained on or tuned on. Every planner of a setting is
-scored on the same test problems (paired). Beside the planners the file holds two references on
+scored on the same test problems (paired). The guidance scale of BHD (lambda_g, its HL
+classifier) and of CHD (lambda_g = lambda_x, the coupled segment classifier) is chosen from
+:data:`GUIDANCE_GRID` by the mean completed sub-tasks on ``--val-episodes`` validation problems
+(ties go to the smaller scale); the row records the grid's validation scores. Beside the planners the file holds two references on
 those problems: the scripted demonstrator (how long the demonstrations are) and the optimal plan
 (A*, the normaliser of the steps per sub-task, Fig. 5).
 
@@ -40,7 +44,8 @@ from chdlite.results import git_state, machine_info, paired_difference, write_js
 TRAIN_SEEDS = 100_000          # demonstrations use problem seeds below this
 VAL_SEED = 500_000
 TEST_SEED = 1_000_000
-PLANNERS = ("transformer",)    # the diffusion planners on tokens join here
+PLANNERS = ("transformer", "diffuser", "bhd", "chd")
+GUIDANCE_GRID = (0.0, 0.1, 1.0, 10.0)
 SCHEMA = 1
 
 
@@ -105,6 +110,42 @@ def optimal_executions(problems: Sequence[Problem], difficulty: str) -> list:
             for p in problems]
 
 
+class DiffusionOnTokens:
+    """A kitchen Diffuser / BHD / CHD behind the interface :func:`run` scores: ``plan_batch``
+    (problem k planned with seed k), ``n_demos`` / ``data_seed`` and a ``payload`` with the
+    training time of its components."""
+
+    def __init__(self, planner):
+        self.planner, self.cfg = planner, planner.cfg
+        self.n_demos, self.data_seed = self.cfg.data.n_demos, self.cfg.data.seed
+        parts = getattr(planner, "payloads", None) or {"net": planner.checkpoint}
+        seconds = [p["extra"].get("train_seconds") for p in parts.values() if p is not None]
+        self.payload = {"extra": {"train_seconds": None if None in seconds else float(sum(seconds))}}
+
+    def with_options(self, **kw) -> "DiffusionOnTokens":
+        return DiffusionOnTokens(self.planner.with_options(**kw))
+
+    def plan_batch(self, problems: Sequence[Problem]) -> List[np.ndarray]:
+        return [self.planner.plan(p.initial, p.goal, seed=k).actions for k, p in enumerate(problems)]
+
+
+def guidance_options(name: str, scale: float) -> dict:
+    """The sampling fields one guidance scale sets: BHD's lambda_g, CHD's lambda_g = lambda_x."""
+    return {"lambda_g": scale} if name == "bhd" else {"lambda_g": scale, "lambda_x": scale}
+
+
+def choose_guidance(name: str, planner: DiffusionOnTokens, difficulty: str, task: str, episodes: int):
+    """(the planner at the scale of :data:`GUIDANCE_GRID` with the best mean completed sub-tasks on
+    ``episodes`` validation problems, {scale: that mean})."""
+    problems = test_problems(task, episodes, seed=VAL_SEED)
+    scores = {}
+    for scale in GUIDANCE_GRID:
+        plans = planner.with_options(**guidance_options(name, scale)).plan_batch(problems)
+        scores[scale] = float(np.mean([execute(p, a, difficulty).completed for p, a in zip(problems, plans)]))
+    best = max(GUIDANCE_GRID, key=lambda sc: (scores[sc], -sc))
+    return planner.with_options(**guidance_options(name, best)), scores
+
+
 def train_planner(name: str, difficulty: str, task: str, budget: str, progress: bool):
     if name == "transformer":
         from chdlite.planners.transformer import TransformerConfig, TransformerPlanner
@@ -112,13 +153,21 @@ def train_planner(name: str, difficulty: str, task: str, budget: str, progress: 
         if cfg.n_demos > TRAIN_SEEDS:
             raise ValueError(f"{cfg.n_demos} demonstrations would reach the validation seeds")
         return TransformerPlanner.train(cfg, progress=progress)
+    if name in ("diffuser", "bhd", "chd"):
+        import chdlite
+        from chdlite import configs
+        cfg = configs.get(f"{name}-kitchen-{difficulty}-{task}", budget)
+        if cfg.data.seed + cfg.data.n_demos > TRAIN_SEEDS:
+            raise ValueError(f"{cfg.data.n_demos} demonstrations would reach the validation seeds")
+        return DiffusionOnTokens(chdlite.train(cfg, progress=progress))
     raise ValueError(f"unknown kitchen planner {name!r}; choose from {PLANNERS}")
 
 
 def run(settings: Sequence[str], planners: Sequence[str], episodes: int, budget: str, out: Optional[Path],
-        resume: bool = True, progress: bool = True) -> dict:
+        resume: bool = True, progress: bool = True, val_episodes: int = 20) -> dict:
     results = {"schema": SCHEMA, "kind": "kitchen", "command": ["python -m chdlite.kitchen_results"] + sys.argv[1:],
-               "budget": budget, "episodes": episodes, "test_seed": TEST_SEED, "val_seed": VAL_SEED,
+               "budget": budget, "episodes": episodes, "val_episodes": val_episodes, "guidance_grid": GUIDANCE_GRID,
+               "test_seed": TEST_SEED, "val_seed": VAL_SEED,
                "train_seeds": f"0..n_demos-1 (< {TRAIN_SEEDS})", "torch_threads": torch.get_num_threads(),
                "machine": machine_info(), "settings": {}}
     results["commit"], results["dirty"] = git_state()
@@ -141,9 +190,15 @@ def run(settings: Sequence[str], planners: Sequence[str], episodes: int, budget:
             t0 = time.perf_counter()
             planner = train_planner(planner_name, difficulty, task, budget, progress)
             trained = time.perf_counter() - t0
+            chosen = {}
+            if planner_name in ("bhd", "chd"):
+                planner, val = choose_guidance(planner_name, planner, difficulty, task, val_episodes)
+                chosen = {"guidance": guidance_options(planner_name, planner.cfg.lambda_g),
+                          "validation_completed": {str(k): v for k, v in val.items()}}
             t0 = time.perf_counter()
             plans = planner.plan_batch(problems)
             row = score(problems, plans, difficulty, optimal)
+            row.update(chosen)
             seen = training_problems(task, planner.cfg.n_demos, planner.cfg.data_seed)
             flags = np.array([p in seen for p in problems])
             done = np.array(row["completed"])
@@ -208,6 +263,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--settings", nargs="+", default=setting_names(), choices=setting_names())
     ap.add_argument("--planners", nargs="+", default=list(PLANNERS), choices=list(PLANNERS))
     ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--val-episodes", type=int, default=20, help="validation problems per guidance scale")
     ap.add_argument("--budget", default=None)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--no-resume", action="store_true")
@@ -223,7 +279,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.episodes < 2:
         ap.error("--episodes must be at least 2 (standard errors need two)")
     res = run(args.settings, args.planners, args.episodes, resolve_budget(args.budget), args.out,
-              resume=not args.no_resume)
+              resume=not args.no_resume, val_episodes=args.val_episodes)
     print(table(res))
     return 0
 

@@ -86,7 +86,7 @@ def test_kitchen_domain_bits_and_the_segment_reward(data):
     import torch
     from chdlite.domain import KitchenDomain
     dom = KitchenDomain("medium")
-    s0, sg = dom.endpoints(data.demos[0].problem)
+    s0, sg = dom.endpoints(data.demos[0].problem.initial, data.demos[0].problem.goal)
     assert s0.shape == sg.shape == (1, 224) and dom.constant_state_bits.sum() == 112
     assert torch.equal(s0[0, dom.constant_state_bits], sg[0, dom.constant_state_bits])   # object names agree
     assert np.array_equal(dom.decode_states(sg)[0], kd.state_tokens(np.array(data.demos[0].problem.goal)))
@@ -104,8 +104,8 @@ def test_kitchen_domain_bits_and_the_segment_reward(data):
     broken = data.hl_tokens[0, 1].copy()
     broken[kd.ROW_INDEX["Salt"], 1] = kd.TOKEN_ID["Stove"]                 # not a value of Salt
     assert dom.segment_reward(data.hl_tokens[0, 0], broken, data.ll_tokens[0, 0]) == worst
-    with pytest.raises(ValueError, match="kitchen Problem"):
-        dom.endpoints((1, 2))
+    with pytest.raises(ValueError, match="the initial state cannot be planned from"):
+        dom.endpoints((1, 2), data.demos[0].problem.goal)
     with pytest.raises(ValueError, match="16 values"):
         dom.decode_actions(torch.zeros(3, 8))
     with pytest.raises(ValueError, match="difficulty"):

@@ -21,7 +21,7 @@ import torch
 
 from chdlite.configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion
-from chdlite.domain import STATE_DIM
+from chdlite.domain import STATE_DIM     # given subgoals are a maze experiment (chapter 4)
 from chdlite.guidance import ValueGuide
 from chdlite.hierarchical_data import segment_endpoint_condition
 from chdlite.planners import hierarchy as H
@@ -76,7 +76,7 @@ class BHDPlanner(H.HierPlanner):
                 frames_g.append(tau_g)
         t_hl = time.perf_counter() - t0
         # the subgoals are final: every segment is a Diffuser inpainting problem between two of them
-        cond_x = segment_endpoint_condition(tau_g, c.h)
+        cond_x = segment_endpoint_condition(tau_g, c.h, self.layout)
         tau_x = cond_x(z.x_T)
         frames_x = [tau_x]
         ll_cond = self.ll_cond(tau_g)
@@ -96,6 +96,9 @@ class BHDPlanner(H.HierPlanner):
     def _given_subgoals(self, subgoals, s0, sg):
         """Validated user subgoals [K, 4] (env units) -> normalised tau^g_0 [1, K, 4]."""
         K = self.cfg.n_subgoals
+        if self.layout.row_states is None:
+            raise ValueError("given subgoals are a maze experiment (chapter 4); this planner's domain "
+                             f"is {type(self.domain).__name__}")
         sub = np.asarray(subgoals, dtype=np.float64)
         if sub.shape != (K, STATE_DIM):
             raise ValueError(f"subgoals must have shape ({K}, {STATE_DIM}) for this config, got {sub.shape}")

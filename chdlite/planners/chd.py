@@ -93,6 +93,8 @@ class CHDPlanner(H.HierPlanner):
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
         self._concurrent: Optional[Concurrent] = None
+        if self.cfg.ll_subgoal_input != "cond":
+            self.layout.require_row_states(f"ll_subgoal_input={self.cfg.ll_subgoal_input!r}")
 
     def to(self, device) -> "CHDPlanner":
         super().to(device)
@@ -133,14 +135,14 @@ class CHDPlanner(H.HierPlanner):
         if mode == "cond":
             return d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
         if mode == "hl_x0":
-            tau_x = with_segment_endpoints(tau_x, g0_hat)
+            tau_x = with_segment_endpoints(tau_x, g0_hat, self.layout)
             post = d.p_mean_variance(self.ll_net()(tau_x, tt, *self.ll_cond(g0_hat)), tau_x, tt)
-            post.mean = with_segment_endpoints(post.mean, g0_hat)
+            post.mean = with_segment_endpoints(post.mean, g0_hat, self.layout)
             return post
-        tau_x = with_segment_endpoints(tau_x, tau_g_in)
+        tau_x = with_segment_endpoints(tau_x, tau_g_in, self.layout)
         post = d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
         # the endpoint outputs carry no loss; the classifier reads the mean with the pair in place
-        post.mean = with_segment_endpoints(post.mean, tau_g)
+        post.mean = with_segment_endpoints(post.mean, tau_g, self.layout)
         return post
 
     def ll_step_resampled(self, tau_x: Tensor, t: int, tau_g: Tensor, tau_g_in: Optional[Tensor],
@@ -178,7 +180,7 @@ class CHDPlanner(H.HierPlanner):
         """tau^x_0; with ``"cond+inpaint"`` / ``"hl_x0"`` its endpoints are set to the subgoals tau^g_0,
         the values that condition the last LL step (so the segments join exactly, as in BHD)."""
         if self.cfg.ll_subgoal_input in ("cond+inpaint", "hl_x0"):
-            return with_segment_endpoints(tau_x, tau_g)
+            return with_segment_endpoints(tau_x, tau_g, self.layout)
         return tau_x
 
     # -- the coupled classifier -----------------------------------------------------------------

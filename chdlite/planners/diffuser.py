@@ -4,46 +4,56 @@ A trajectory is ``tau = [B, H, 6]`` with rows ``(x, y, vx, vy, ax, ay)`` min-max
 [-1, 1]. Goal-reaching is conditioning by inpainting: the start state at index 0 and the goal
 state (goal xy, zero velocity) at index H-1 are written in after the initial noise and after
 every reverse step, and in training (so they carry no loss).
+
+In the kitchen a row is one action in analog bits ([B, H, 16]) and holds no state, so nothing
+is inpainted and the start and goal states reach the network only as its cond vector
+(``endpoint_cond``, which the kitchen's configs therefore keep on).
 """
 from __future__ import annotations
 
 from typing import Optional
 
-import numpy as np
 import torch
 
 from chdlite import data as data_lib
 from chdlite.configs import DiffuserConfig
 from chdlite.diffusion import GaussianDiffusion
-from chdlite.domain import PAIR_DIM, STATE_DIM, TRANSITION_DIM, MazeDomain, transitions
+from chdlite.domain import MAZE, for_config, layout_for, transitions
 from chdlite.guidance import Inpaint
 from chdlite.nets import TemporalUnet
-from chdlite.planners.base import Plan
 from chdlite.training import cached, fit, seed_everything
 
 
 def build(cfg: DiffuserConfig):
     """The network and the diffusion schedule of a config."""
-    net = TemporalUnet(cfg.horizon, TRANSITION_DIM, dim=cfg.dim, dim_mults=cfg.dim_mults,
-                       cond_dim=PAIR_DIM if cfg.endpoint_cond else 0)
+    lay = layout_for(cfg)
+    if lay.row_states is None and not cfg.endpoint_cond:
+        raise ValueError(f"{cfg.name}: this domain's rows hold no state, so the start and goal can only reach "
+                         "the network as its cond vector; keep endpoint_cond=True")
+    net = TemporalUnet(cfg.horizon, lay.row_dim, dim=cfg.dim, dim_mults=cfg.dim_mults,
+                       cond_dim=lay.pair_dim if cfg.endpoint_cond else 0)
     return net, GaussianDiffusion.for_config(cfg)
 
 
-def endpoint_condition(start: torch.Tensor, goal: torch.Tensor, horizon: int) -> Inpaint:
+def endpoint_condition(start: torch.Tensor, goal: torch.Tensor, horizon: int, layout=MAZE) -> Inpaint:
     """Inpaint the normalised start state at index 0 and goal state at index H-1.
 
-    start, goal: ``[B, 4]`` normalised states. Returns a condition for ``[B, H, 6]`` samples.
+    start, goal: ``[B, 4]`` normalised states. Returns a condition for ``[B, H, 6]`` samples
+    (empty where rows hold no state, as in the kitchen).
     """
     B = start.shape[0]
-    return Inpaint.at_indices((B, horizon, TRANSITION_DIM), {0: start, -1: goal}, dims=slice(0, STATE_DIM))
+    shape = (B, horizon, layout.row_dim)
+    if layout.row_states is None:
+        return Inpaint(torch.zeros(shape, dtype=torch.bool), torch.zeros(shape))
+    return Inpaint.at_indices(shape, {0: start, -1: goal}, dims=layout.row_states)
 
 
-def endpoint_vector(cond: Inpaint) -> torch.Tensor:
-    """The inpainted start and goal states as one flat vector per sample: [B, 8]."""
-    return torch.cat([cond.values[:, 0, :STATE_DIM], cond.values[:, -1, :STATE_DIM]], dim=-1)
+def endpoint_vector(start: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """The start and goal states as one flat vector per sample: [B, 8] (kitchen [B, 448])."""
+    return torch.cat([start, goal], dim=-1)
 
 
-def make_denoiser(net: TemporalUnet, cfg: DiffuserConfig, cond: Inpaint):
+def make_denoiser(net: TemporalUnet, cfg: DiffuserConfig, vec: torch.Tensor):
     """f(x_t, t) for the sampler and the loss.
 
     With ``cfg.endpoint_cond`` the network also receives the inpainted start and goal as a flat
@@ -56,7 +66,6 @@ def make_denoiser(net: TemporalUnet, cfg: DiffuserConfig, cond: Inpaint):
     """
     if not cfg.endpoint_cond:
         return lambda x, t: net(x, t)
-    vec = endpoint_vector(cond)
     return lambda x, t: net(x, t, vec)
 
 
@@ -76,7 +85,8 @@ class DiffuserPlanner:
     def __init__(self, cfg: DiffuserConfig, net: TemporalUnet, diffusion: GaussianDiffusion,
                  normalizer: "data_lib.Normalizer", history: Optional[dict] = None, checkpoint: Optional[dict] = None):
         self.cfg, self.net, self.diffusion, self.normalizer = cfg, net.eval(), diffusion, normalizer
-        self.domain = MazeDomain(cfg.data.maze, normalizer)
+        self.domain = for_config(cfg, normalizer)
+        self.layout = self.domain.layout
         self.history = history or {}
         self.checkpoint = checkpoint
 
@@ -84,33 +94,28 @@ class DiffuserPlanner:
     def horizon(self) -> int:
         return self.cfg.horizon
 
-    def denoiser_for(self, cond: Inpaint):
-        """The denoiser f(x_t, t) of one planning problem (``cond``: its endpoint condition)."""
-        return make_denoiser(self.net, self.cfg, cond)
-
-    def condition_for(self, obs, goal_xy, batch: int = 1) -> Inpaint:
-        """The endpoint condition of a plan request (refused with a ValueError where the domain
-        cannot plan it), for ``batch`` samples."""
-        s0, sg = self.domain.endpoints(obs, goal_xy)
-        return endpoint_condition(s0.expand(batch, -1), sg.expand(batch, -1), self.horizon)
+    def endpoints(self, obs, goal, batch: int = 1):
+        """(inpainting condition, endpoint vector [batch, 2 D]) of a plan request (refused with a
+        ValueError where the domain cannot plan it)."""
+        s0, sg = self.domain.endpoints(obs, goal)
+        s0, sg = s0.expand(batch, -1), sg.expand(batch, -1)
+        return endpoint_condition(s0, sg, self.horizon, self.layout), endpoint_vector(s0, sg)
 
     @torch.no_grad()
-    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False) -> Plan:
+    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False):
         """Sample one trajectory from ``obs`` ([x, y, vx, vy]) to ``goal_xy``.
 
         Returns a Plan with states [H, 4] and actions [H, 2] in environment coordinates; with
         ``return_frames`` the whole chain x_T..x_0 is in ``plan.info["frames"]`` ([T+1, H, 6]).
+        In the kitchen: ``plan(initial_state, goal_state)`` -> a TokenPlan (actions [H, 2]).
         """
         g = torch.Generator().manual_seed(int(seed))
-        cond = self.condition_for(obs, goal_xy)
-        shape = (1, self.horizon, TRANSITION_DIM)
-        out = self.diffusion.sample(self.denoiser_for(cond), shape, generator=g, condition=cond, return_frames=return_frames)
+        cond, vec = self.endpoints(obs, goal_xy)
+        shape = (1, self.horizon, self.layout.row_dim)
+        out = self.diffusion.sample(make_denoiser(self.net, self.cfg, vec), shape, generator=g, condition=cond,
+                                    return_frames=return_frames)
         x0, frames = out if return_frames else (out, None)
-        states, actions = self.domain.decode(x0[0])
-        info = {}
-        if frames is not None:
-            info["frames"] = self.normalizer.unnormalize(frames[:, 0].numpy())
-        return Plan(states=states, actions=actions, subgoals=None, info=info)
+        return self.domain.flat_plan(x0[0], None if frames is None else frames[:, 0])
 
     @classmethod
     def from_checkpoint(cls, cfg: DiffuserConfig, payload: dict, use_ema: bool = True, snapshot: Optional[int] = None):
@@ -140,22 +145,45 @@ def training_data(cfg):
     return demos, normalizer, starts
 
 
+class MazeWindows:
+    """The flat planner's training data in a maze: H-step windows of the demonstration stream."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.demos, self.normalizer, self.starts = training_data(cfg)
+
+    def batch(self, B: int, g: torch.Generator):
+        """(x0 [B, H, 6], start [B, 4], goal [B, 4]), normalised: the windows' own two ends."""
+        idx = torch.randint(0, len(self.starts), (B,), generator=g).numpy()
+        rows = data_lib.stack_window(self.demos, self.starts[idx], self.cfg.horizon)
+        x0 = torch.as_tensor(self.normalizer.normalize(rows), dtype=torch.float32)
+        st = MAZE.row_states
+        return x0, x0[:, 0, st], x0[:, -1, st]
+
+
+def flat_data(cfg):
+    """The training data of a flat config: its ``data`` field's ``flat_data`` (the kitchen's) or
+    :class:`MazeWindows`."""
+    make = getattr(cfg.data, "flat_data", None)
+    return make(cfg) if make is not None else MazeWindows(cfg)
+
+
 def _train(cfg: DiffuserConfig, progress: bool = True) -> dict:
-    demos, normalizer, starts = training_data(cfg)
+    data = flat_data(cfg)
     gen = seed_everything(cfg.seed)
     net, diffusion = build(cfg)
+    lay = layout_for(cfg)
 
     def loss_fn(step, g):
-        idx = torch.randint(0, len(starts), (cfg.batch_size,), generator=g).numpy()
-        batch = data_lib.stack_window(demos, starts[idx], cfg.horizon)
-        x0 = torch.as_tensor(normalizer.normalize(batch), dtype=torch.float32)
-        cond = endpoint_condition(x0[:, 0, :STATE_DIM], x0[:, -1, :STATE_DIM], cfg.horizon)
-        return {"loss": diffusion.training_loss(make_denoiser(net, cfg, cond), x0, generator=g, condition=cond)}
+        x0, start, goal = data.batch(cfg.batch_size, g)
+        cond = endpoint_condition(start, goal, cfg.horizon, lay)
+        denoiser = make_denoiser(net, cfg, endpoint_vector(start, goal))
+        return {"loss": diffusion.training_loss(denoiser, x0, generator=g, condition=cond)}
 
     res = fit({"net": net}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
               snapshot_every=cfg.snapshot_every, desc=f"train {cfg.name}", progress=progress,
               lr_warmup=cfg.lr_warmup)
-    return res.checkpoint_parts(normalizer)
+    return res.checkpoint_parts(data.normalizer)
 
 
 def train(cfg: DiffuserConfig, retrain: bool = False, progress: bool = True) -> DiffuserPlanner:

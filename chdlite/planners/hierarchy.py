@@ -22,12 +22,11 @@ from chdlite.classifiers import build_classifier, hl_log_p, train_classifier
 from chdlite.concurrency import trace_network
 from chdlite.configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion
-from chdlite.domain import MazeDomain, PAIR_DIM, STATE_DIM, TRANSITION_DIM
+from chdlite.domain import for_config, layout_for
 from chdlite.guidance import ValueGuide
-from chdlite.hierarchical_data import (HierData, inpainting_ll_batch, join_segments, noisy_pair_ll_batch,
-                                       plan_endpoint_condition, subgoal_condition, subgoal_pairs)
+from chdlite.hierarchical_data import (MAZE, hier_data, inpainting_ll_batch, noisy_pair_ll_batch,
+                                       plan_endpoint_condition, subgoal_pairs)
 from chdlite.nets import TemporalUnet
-from chdlite.planners.base import Plan
 from chdlite.training import cached, fit, seed_everything
 
 Tensor = torch.Tensor
@@ -35,14 +34,16 @@ Tensor = torch.Tensor
 
 # ----------------------------------------------------------------------------- networks
 def build_hl(cfg: HierConfig) -> TemporalUnet:
-    """HL denoiser eps/x0_theta_g(tau^g_t, t): a temporal U-Net over the K subgoals [B, K, 4]."""
-    return TemporalUnet(cfg.n_subgoals, STATE_DIM, dim=cfg.hl_dim, dim_mults=cfg.hl_dim_mults)
+    """HL denoiser eps/x0_theta_g(tau^g_t, t): a temporal U-Net over the K subgoals [B, K, 4]
+    (the kitchen's: [B, 11, 224])."""
+    return TemporalUnet(cfg.n_subgoals, layout_for(cfg).state_dim, dim=cfg.hl_dim, dim_mults=cfg.hl_dim_mults)
 
 
 def build_ll(cfg: HierConfig) -> TemporalUnet:
-    """LL denoiser over one segment [B, h, 6]; with ``cfg.ll_cond_vector`` it also reads a subgoal
-    pair [B, 8] as its cond vector (CHD's noisy pair, or BHD's clean one)."""
-    return TemporalUnet(cfg.h, TRANSITION_DIM, dim=cfg.ll_dim, dim_mults=cfg.ll_dim_mults,
+    """LL denoiser over one segment [B, h, 6] (kitchen: [B, h, 16]); with ``cfg.ll_cond_vector`` it
+    also reads a subgoal pair [B, 8] ([B, 448]) as its cond vector (CHD's noisy pair, or BHD's
+    clean one)."""
+    return TemporalUnet(cfg.h, layout_for(cfg).row_dim, dim=cfg.ll_dim, dim_mults=cfg.ll_dim_mults,
                         cond_dim=ll_cond_dim(cfg))
 
 
@@ -51,7 +52,7 @@ def ll_cond_dim(cfg: HierConfig) -> int:
     it is present (9, an LL trained with ``ll_cond_dropout`` for classifier-free guidance)."""
     if not cfg.ll_cond_vector:
         return 0
-    return PAIR_DIM + (1 if cfg.ll_cond_dropout > 0 else 0)
+    return layout_for(cfg).pair_dim + (1 if cfg.ll_cond_dropout > 0 else 0)
 
 
 def levels(t: int, n: int, device="cpu") -> Tensor:
@@ -74,12 +75,13 @@ class Noise:
     z_x: Tensor
 
     @classmethod
-    def draw(cls, seed: int, K: int, N: int, h: int, T: int, device="cpu") -> "Noise":
+    def draw(cls, seed: int, K: int, N: int, h: int, T: int, device="cpu", layout=None) -> "Noise":
+        lay = MAZE if layout is None else layout
         g = torch.Generator().manual_seed(int(seed))
-        g_T = torch.randn((1, K, STATE_DIM), generator=g)
-        x_T = torch.randn((N, h, TRANSITION_DIM), generator=g)
-        z_g = torch.randn((T + 1, 1, K, STATE_DIM), generator=g)
-        z_x = torch.randn((T + 1, N, h, TRANSITION_DIM), generator=g)
+        g_T = torch.randn((1, K, lay.state_dim), generator=g)
+        x_T = torch.randn((N, h, lay.row_dim), generator=g)
+        z_g = torch.randn((T + 1, 1, K, lay.state_dim), generator=g)
+        z_x = torch.randn((T + 1, N, h, lay.row_dim), generator=g)
         return cls(*(v.to(device) for v in (g_T, x_T, z_g, z_x)))
 
 
@@ -87,13 +89,14 @@ class Noise:
 def _train_hl(cfg: HierConfig, progress: bool) -> dict:
     """The HL diffuser on tau^g_0 [B, K, 4] (boundary states of L-step windows), start and goal
     inpainted at every level, the DDPM simple loss (the HL term of L_Diff, App. D.1)."""
-    hd = HierData(cfg)
+    hd = hier_data(cfg)
     gen = seed_everything(cfg.seed)
     hl, d = build_hl(cfg), GaussianDiffusion.for_config(cfg)
+    domain = for_config(cfg, hd.normalizer)
 
     def loss_fn(step, g):
         g0 = hd.subgoals(hd.draw_starts(cfg.batch_size, g))
-        cond = subgoal_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals)
+        cond = domain.hl_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals)
         return {"loss_g": d.training_loss(hl, g0, generator=g, condition=cond)}
 
     lr, steps = cfg.hl_optimisation
@@ -107,7 +110,7 @@ def _train_ll(cfg: HierConfig, progress: bool) -> dict:
     """The LL denoiser, ``ll_batch_size`` segments per step, the DDPM simple loss: the inpainting
     LL (``cfg.ll_input == "inpaint"``, BHD's, App. B) on any h-step window with clean endpoints,
     or CHD's LL term of L_Diff (App. D.1) with the noisy subgoal pair (``"cond"``, ``"cond+inpaint"``)."""
-    hd = HierData(cfg)
+    hd = hier_data(cfg)
     gen = seed_everything(cfg.seed)
     ll, d = build_ll(cfg), GaussianDiffusion.for_config(cfg)
 
@@ -187,6 +190,10 @@ class HierPlanner:
     -> ``Plan.info["rounds"]``      int          sequential network rounds of the plan
     ==============================  ===========  ==============================================
 
+    In the kitchen (a config whose ``data`` is a ``KitchenDataConfig``) the request is
+    ``plan(initial_state, goal_state, seed)`` and the answer a ``TokenPlan``: actions [N h, 2]
+    and subgoals [K, 14, 2] as token ids (``KitchenDomain.hier_plan``).
+
     A start or goal outside the maze or in a wall is refused (``MazeDomain.endpoints``).
     """
 
@@ -205,7 +212,8 @@ class HierPlanner:
         self.hl, self.ll = hl.to(self.device).eval(), ll.to(self.device).eval()
         self.diffusion = GaussianDiffusion.for_config(cfg, self.device)
         self.normalizer = normalizer
-        self.domain = MazeDomain(cfg.data.maze, normalizer)
+        self.domain = for_config(cfg, normalizer)
+        self.layout = self.domain.layout
         self.classifiers: Dict[str, nn.Module] = classifiers if classifiers is not None else {}
         for m in self.classifiers.values():
             m.to(self.device)
@@ -280,7 +288,7 @@ class HierPlanner:
             return self.hl
         if "hl" not in self._traced:
             K = self.cfg.n_subgoals
-            self._traced["hl"] = trace_network(self.hl, torch.zeros(1, K, STATE_DIM, device=self.device),
+            self._traced["hl"] = trace_network(self.hl, torch.zeros(1, K, self.layout.state_dim, device=self.device),
                                                levels(1, 1, self.device))
         return self._traced["hl"]
 
@@ -291,8 +299,8 @@ class HierPlanner:
             return self.ll
         if "ll" not in self._traced:
             c = self.cfg
-            example = torch.zeros(1, c.n_subgoals, STATE_DIM, device=self.device)
-            ex = [torch.zeros(c.n_segments, c.h, TRANSITION_DIM, device=self.device),
+            example = torch.zeros(1, c.n_subgoals, self.layout.state_dim, device=self.device)
+            ex = [torch.zeros(c.n_segments, c.h, self.layout.row_dim, device=self.device),
                   levels(1, c.n_segments, self.device), *self.ll_cond(example)]
             self._traced["ll"] = trace_network(self.ll, *ex)
         return self._traced["ll"]
@@ -324,26 +332,17 @@ class HierPlanner:
         """(HL condition on tau^g, plan-endpoint condition on the segments) for the normalised
         start s0 [1, 4] and goal sg [1, 4], on the device."""
         c = self.cfg
-        return (subgoal_condition(s0, sg, c.n_subgoals).to(self.device),
-                plan_endpoint_condition(s0, sg, c.n_segments, c.h).to(self.device))
+        return (self.domain.hl_condition(s0, sg, c.n_subgoals).to(self.device),
+                plan_endpoint_condition(s0, sg, c.n_segments, c.h, self.layout).to(self.device))
 
     def noise(self, seed: int) -> Noise:
         c = self.cfg
-        return Noise.draw(seed, c.n_subgoals, c.n_segments, c.h, c.n_diffusion_steps, self.device)
+        return Noise.draw(seed, c.n_subgoals, c.n_segments, c.h, c.n_diffusion_steps, self.device, self.layout)
 
-    def assemble(self, tau_g: Tensor, tau_x: Tensor, info: dict, frames_g=None, frames_x=None) -> Plan:
-        """A Plan in env units from tau^g_0 [1, K, 4] and tau^x_0 [N, h, 6] (and the chains'
-        frames, lists of those shapes, when given)."""
-        dom, N = self.domain, self.cfg.n_segments
-        states, actions = dom.decode(join_segments(tau_x, N)[0])
-        info = dict(info, subgoal_index=data_lib.subgoal_indices(self.cfg.n_subgoals, self.cfg.h),
-                    segments=dom.normalizer.unnormalize(tau_x.cpu().numpy()))      # [N, h, 6], unjoined
-        if frames_g is not None:
-            info["subgoal_frames"] = dom.decode_states(torch.cat(frames_g))
-            joined = torch.cat([join_segments(f, N) for f in frames_x])
-            info["frames"] = dom.normalizer.unnormalize(joined.cpu().numpy())
-            info["segment_frames"] = dom.normalizer.unnormalize(torch.stack(frames_x).cpu().numpy())
-        return Plan(states=states, actions=actions, subgoals=dom.decode_states(tau_g[0]), info=info)
+    def assemble(self, tau_g: Tensor, tau_x: Tensor, info: dict, frames_g=None, frames_x=None):
+        """The domain's plan from tau^g_0 [1, K, D_g] and tau^x_0 [N, h, D_x] (and the chains'
+        frames, lists of those shapes, when given): ``domain.hier_plan``."""
+        return self.domain.hier_plan(tau_g, tau_x, self.cfg.n_segments, info, frames_g, frames_x)
 
     def hl_value_guide(self, cond_g, calls: Optional[list] = None) -> Optional[ValueGuide]:
         """BHD's HL classifier guidance (Appendix B), also CHD's ``classifier="hl"`` ablation:

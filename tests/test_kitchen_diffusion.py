@@ -1,0 +1,136 @@
+"""Diffuser, BHD and CHD on the kitchen's analog bits: the maze's planners, run through a
+KitchenDomain (tiny configs, so these check wiring and invariants, not planning quality)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import chdlite
+from chdlite import configs
+from chdlite.bits import to_bits
+from chdlite.classifiers import noisy_classifier_inputs
+from chdlite.diffusion import GaussianDiffusion
+from chdlite.domain import KitchenDomain, kitchen_layout
+from chdlite.envs import kitchen_domain as kd
+from chdlite.envs.kitchen import SETTINGS, sample_problem
+from chdlite.hierarchical_data import hier_data, noisy_pair_ll_batch, subgoal_condition
+from chdlite.kitchen_data import KitchenDataConfig, TokenPlan
+from chdlite.kitchen_eval import execute
+
+TINY = dict(train_steps=6, cls_train_steps=6, n_diffusion_steps=3, hl_dim=8, ll_dim=8, cls_dim=8,
+            cls_hidden=16, batch_size=4, ll_batch_size=4, cls_batch_size=8, lr_warmup=0, snapshot_every=0,
+            data=KitchenDataConfig("easy", "single", n_demos=12), parallel="serial")
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+
+
+def problem(k=0, task="single"):
+    return sample_problem(np.random.default_rng(1_000_000 + k), task)
+
+
+@pytest.mark.parametrize("kind", ["bhd", "chd"])
+def test_hierarchical_planners_plan_tokens_with_the_start_goal_and_objects_inpainted(cache, kind):
+    cfg = configs.get(f"{kind}-kitchen-easy-single", **TINY)
+    planner = chdlite.train(cfg, progress=False)
+    p = problem()
+    plan = planner.plan(p.initial, p.goal, seed=0, return_frames=True)
+    h = SETTINGS["easy"]["ll_horizon"]
+    assert isinstance(plan, TokenPlan) and plan.info["segments"].shape == (10, h, 2)
+    # the plan is each segment up to its first [PAD], in order
+    segs = plan.info["segments"]
+    lengths = [int(np.argmax(s[:, 0] == kd.PAD_ID)) if (s[:, 0] == kd.PAD_ID).any() else h for s in segs]
+    assert np.array_equal(plan.actions, np.concatenate([s[:n] for s, n in zip(segs, lengths)]).reshape(-1, 2))
+    assert plan.subgoals.shape == (11, kd.N_ROWS, 2)
+    assert np.array_equal(plan.subgoals[0], kd.state_tokens(np.array(p.initial)))
+    assert np.array_equal(plan.subgoals[-1], kd.state_tokens(np.array(p.goal)))
+    # the object column of every subgoal, at every level of the chain, is the fixed object order
+    objects = kd.state_tokens(np.array(p.initial))[:, 0]
+    assert (plan.info["subgoal_frames"][..., 0] == objects).all()
+    assert plan.info["subgoal_frames"].shape == (4, 11, kd.N_ROWS, 2)
+    assert plan.info["segment_frames"].shape == (4, 10, h, 2)
+    run = execute(p, plan.actions, "easy")        # any decoded plan executes (maybe infeasibly)
+    assert 0 <= run.completed <= 10
+    # the same seed gives the same plan
+    assert np.array_equal(planner.plan(p.initial, p.goal, seed=0).actions, plan.actions)
+
+
+def test_flat_diffuser_plans_the_flat_horizon(cache):
+    cfg = configs.get("diffuser-kitchen-medium-multi", train_steps=6, n_diffusion_steps=3, dim=8, batch_size=4,
+                      lr_warmup=0, data=KitchenDataConfig("medium", "multi", n_demos=12))
+    planner = chdlite.train(cfg, progress=False)
+    p = problem(task="multi")
+    plan = planner.plan(p.initial, p.goal, seed=1)
+    assert plan.actions.shape == (SETTINGS["medium"]["flat_horizon"], 2) and plan.subgoals is None
+    with pytest.raises(ValueError, match="cond vector"):
+        chdlite.train(dataclasses.replace(cfg, endpoint_cond=False), progress=False)
+    with pytest.raises(ValueError, match="the goal state cannot be planned from"):
+        planner.plan(p.initial, (0,) * 3)
+
+
+def test_a_kitchen_chd_refuses_an_ll_that_would_inpaint_states(cache):
+    cfg = configs.get("chd-kitchen-easy-single", **TINY)
+    planner = chdlite.train(cfg, progress=False)
+    with pytest.raises(ValueError, match="hold no state"):
+        planner.with_options(**{}).__class__(dataclasses.replace(cfg, ll_subgoal_input="hl_x0"), planner.hl,
+                                             planner.ll, planner.normalizer, planner.classifiers)
+    hd = hier_data(dataclasses.replace(cfg, ll_subgoal_input="cond+inpaint"))
+    with pytest.raises(ValueError, match="hold no state"):
+        noisy_pair_ll_batch(dataclasses.replace(cfg, ll_subgoal_input="cond+inpaint"),
+                            GaussianDiffusion(3, predict="x0"), hd, 4, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="K = 11 subgoals"):
+        hier_data(dataclasses.replace(cfg, h=8))
+
+
+def test_the_noisy_pair_keeps_start_goal_and_object_bits_clean():
+    cfg = configs.get("chd-kitchen-easy-single", **TINY)
+    hd = hier_data(cfg)
+    d = GaussianDiffusion(3, predict="x0")
+    g = torch.Generator().manual_seed(0)
+    x0, t, pair, cond = noisy_pair_ll_batch(cfg, d, hd, 64, g)
+    assert x0.shape == (64, 10, 16) and pair.shape == (64, 448) and not cond.mask.any()
+    known = kitchen_layout().known_pair()
+    # the object bits are +-1 exactly at every level (clean), the value bits are noised somewhere
+    assert torch.isin(pair[:, known], torch.tensor([-1.0, 1.0])).all()
+    assert not torch.isin(pair[:, ~known], torch.tensor([-1.0, 1.0])).all()
+
+
+def test_subgoal_condition_inpaints_the_known_bits_of_every_subgoal():
+    lay = kitchen_layout()
+    p = problem()
+    dom = KitchenDomain("easy")
+    s0, sg = dom.endpoints(p.initial, p.goal)
+    cond = subgoal_condition(s0, sg, 11, lay)
+    x = cond(torch.zeros(1, 11, 224))
+    assert torch.equal(x[0, 0], s0[0]) and torch.equal(x[0, -1], sg[0])
+    assert torch.equal(x[0, 5, lay.known], s0[0, lay.known]) and (x[0, 5, ~lay.known] == 0).all()
+
+
+def test_segment_classifier_targets_come_from_the_simulator():
+    cfg = configs.get("chd-kitchen-easy-single", **TINY)
+    hd = hier_data(cfg)
+    d = GaussianDiffusion(3, predict="x0")
+    x, t, pairs, target = noisy_classifier_inputs(cfg, d, hd, 200, torch.Generator().manual_seed(1), "segment")
+    h = cfg.h
+    scale = 1.0 / (h - 1)
+    assert x.shape == (200, h, 16) and pairs.shape == (200, 448)
+    steps = np.round(-target.numpy() / scale).astype(int)
+    # a matched pair earns minus its segment's length (<= h); about half are mismatched, which
+    # mostly miss their subgoal (-(h + 1))
+    assert set(steps.tolist()) <= set(range(0, h + 2))
+    assert 0.2 < (steps == h + 1).mean() < 0.7
+    # mismatch rewards are the domain's simulator reward
+    s = np.array([0, 1]); i = torch.tensor([0, 3]); other = torch.tensor([1, 0]); j = torch.tensor([2, 3])
+    r = hd.mismatch_rewards(s, i, other, j)
+    dom = KitchenDomain("easy")
+    tok = hd.data
+    want = [dom.segment_reward(tok.hl_tokens[1, 2], tok.hl_tokens[1, 3], tok.ll_tokens[0, 0]),
+            dom.segment_reward(tok.hl_tokens[0, 3], tok.hl_tokens[0, 4], tok.ll_tokens[1, 3])]
+    assert r.tolist() == want
+    # matched: a demonstration's own segment reaches its subgoal in exactly its length
+    assert (hd.rewards(np.arange(12)) == -hd.lengths).all()
+    assert np.array_equal(to_bits(tok.hl_tokens).reshape(12, 11, 224), hd.hl.numpy())

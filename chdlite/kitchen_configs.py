@@ -5,7 +5,10 @@ their data, so the same trainers, planners and ablation options run on analog bi
 paper fixes (App. E.2, Table 5): K = 11 subgoals (the start and the state after each of the 10
 sub-tasks), the LL horizon h = 10 / 12 / 14, the flat horizon, x0-prediction with clipping,
 thresholded decoding. What it leaves open and is set here for a CPU: network widths, T, steps,
-and the guidance scales (chosen on validation problems by ``chdlite.kitchen_results``).
+and the guidance scales (chosen on validation problems by ``chdlite.kitchen_results``). The
+widths and steps were picked on 20 validation problems of easy-single with BHD (HL width 32 /
+64 / 128, LL width 32 / 64, 2000 / 6000 steps; the HL's width mattered most); the numbers are
+not kept, so treat the choice as a starting point, not a tuned optimum.
 
 How the subgoals reach the LL: a kitchen segment holds actions only, so there is nothing to
 inpaint and both LLs read the pair as a cond vector. BHD's LL is trained on the clean pair (the
@@ -30,8 +33,8 @@ def kitchen_diffuser(difficulty: str, task: str, budget: str) -> DiffuserConfig:
     return DiffuserConfig(name=f"diffuser-kitchen-{difficulty}-{task}", budget=budget,
                           data=KitchenDataConfig(difficulty, task, N_DEMOS[budget]),
                           horizon=SETTINGS[difficulty]["flat_horizon"], n_diffusion_steps=20, predict="x0",
-                          dim=64 if full else 32, dim_mults=(1, 2, 4), batch_size=32, lr=1e-3, lr_warmup=200,
-                          train_steps=50_000 if full else 2000, endpoint_cond=True)
+                          dim=64, dim_mults=(1, 2, 4), batch_size=32, lr=1e-3, lr_warmup=200,
+                          train_steps=50_000 if full else 5000, endpoint_cond=True)
 
 
 def kitchen_hier(kind: str, difficulty: str, task: str, budget: str) -> HierConfig:
@@ -39,10 +42,10 @@ def kitchen_hier(kind: str, difficulty: str, task: str, budget: str) -> HierConf
     return HierConfig(name=f"{kind}-kitchen-{difficulty}-{task}", budget=budget, kind=kind,
                       data=KitchenDataConfig(difficulty, task, N_DEMOS[budget]),
                       n_subgoals=N_SUBGOALS + 1, h=SETTINGS[difficulty]["ll_horizon"], n_diffusion_steps=20,
-                      predict="x0", hl_dim=64 if full else 32, hl_dim_mults=(1, 2), ll_dim=64 if full else 32,
-                      ll_dim_mults=(1, 2), cls_dim=32 if full else 16, cls_dim_mults=(1, 2),
+                      predict="x0", hl_dim=128, hl_dim_mults=(1, 2), ll_dim=64, ll_dim_mults=(1, 2),
+                      cls_dim=32 if full else 16, cls_dim_mults=(1, 2),
                       batch_size=32, ll_batch_size=64, cls_batch_size=64, lr=1e-3, lr_warmup=200,
-                      train_steps=50_000 if full else 2000, cls_train_steps=20_000 if full else 2000,
+                      train_steps=50_000 if full else 5000, cls_train_steps=20_000 if full else 3000,
                       ll_subgoal_input="cond", ll_endpoint_cond=True, cls_goal_input=False,
                       segment_reward="subgoal", cls_mismatch=0.5,
                       classifier="hl" if kind == "bhd" else "segment", t_max=None)

@@ -8,7 +8,10 @@ thresholded decoding. What it leaves open and is set here for a CPU: network wid
 and the guidance scales (chosen on validation problems by ``chdlite.kitchen_results``). The
 widths and steps were picked on 20 validation problems of easy-single with BHD (HL width 32 /
 64 / 128, LL width 32 / 64, 2000 / 6000 steps; the HL's width mattered most); the numbers are
-not kept, so treat the choice as a starting point, not a tuned optimum.
+not kept, so treat the choice as a starting point, not a tuned optimum. The flat Diffuser runs
+over the whole horizon (96 to 128 rows), so its width-32 U-Net and 3000 steps already cost about
+as much CPU time as BHD's HL and LL together; the results file records each planner's training
+seconds.
 
 How the subgoals reach the LL: a kitchen segment holds actions only, so there is nothing to
 inpaint and both LLs read the pair as a cond vector. BHD's LL is trained on the clean pair (the
@@ -33,8 +36,8 @@ def kitchen_diffuser(difficulty: str, task: str, budget: str) -> DiffuserConfig:
     return DiffuserConfig(name=f"diffuser-kitchen-{difficulty}-{task}", budget=budget,
                           data=KitchenDataConfig(difficulty, task, N_DEMOS[budget]),
                           horizon=SETTINGS[difficulty]["flat_horizon"], n_diffusion_steps=20, predict="x0",
-                          dim=64, dim_mults=(1, 2, 4), batch_size=32, lr=1e-3, lr_warmup=200,
-                          train_steps=50_000 if full else 5000, endpoint_cond=True)
+                          dim=64 if full else 32, dim_mults=(1, 2, 4), batch_size=32, lr=1e-3, lr_warmup=200,
+                          train_steps=50_000 if full else 3000, endpoint_cond=True)
 
 
 def kitchen_hier(kind: str, difficulty: str, task: str, budget: str) -> HierConfig:

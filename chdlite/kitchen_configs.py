@@ -24,7 +24,7 @@ demonstration's own segment arrives).
 """
 from __future__ import annotations
 
-from chdlite.configs import DiffuserConfig, HierConfig, register
+from chdlite.configs import DiffuserConfig, HierConfig, get, register
 from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, TASKS
 from chdlite.kitchen_data import KitchenDataConfig
 
@@ -52,6 +52,18 @@ def kitchen_hier(kind: str, difficulty: str, task: str, budget: str) -> HierConf
                       ll_subgoal_input="cond", ll_endpoint_cond=True, cls_goal_input=False,
                       segment_reward="subgoal", cls_mismatch=0.5,
                       classifier="hl" if kind == "bhd" else "segment", t_max=None)
+
+
+def live(kind: str, difficulty: str = "easy", task: str = "single"):
+    """The small configs that chapter 07 and exercise 6 train live, about two minutes for all
+    three planners on 2 cores: the default configs with 600 demonstrations and 400 steps per
+    component (300 for the classifiers), one twelfth of the default's training. Plans from them
+    are much weaker than the results file's; they show the pipeline, not its numbers."""
+    data = KitchenDataConfig(difficulty, task, 600)
+    base = f"{kind}-kitchen-{difficulty}-{task}"
+    if kind == "diffuser":
+        return get(base, "default", data=data, train_steps=400, name=f"{base}-live")
+    return get(base, "default", data=data, train_steps=400, cls_train_steps=300, name=f"{base}-live")
 
 
 def names():

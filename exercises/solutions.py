@@ -1,4 +1,4 @@
-"""Reference solutions of the four coupling exercises (exercises/ex*_*.md).
+"""Reference solutions of the coupling exercises (exercises/ex*_*.md).
 
 Read these after you have tried: each notebook falls back on them (and says so) until your own
 function passes its check. They depend only on torch and chdlite, so both the notebooks (whose
@@ -70,3 +70,28 @@ def coupled_round(planner, ctx, z, t, tau_g, tau_x, g_up, x0_up):
     new_g = d.step(post_g, t, mean=mean_g, noise=z.z_g[t], condition=ctx.cond_g).x
     new_x = d.step(post_x, t + 1, mean=mean_x, noise=z.z_x[t + 1], condition=ctx.cond_x).x
     return new_g, new_x, post_g.x0
+
+
+# ---------------------------------------------------------------- exercise 6
+def unreached_segments(subgoals, segments, h: int):
+    """True where segment i, run from subgoal i with kd.apply, does not reach subgoal i + 1 within
+    h actions (stopping at its first [PAD] or infeasible action); an invalid subgoal is never reached."""
+    import numpy as np
+    from chdlite.envs import kitchen_domain as kd
+    out = []
+    for i, seg in enumerate(segments):
+        try:
+            s, goal = kd.tokens_to_state(subgoals[i]), kd.tokens_to_state(subgoals[i + 1])
+        except ValueError:
+            out.append(True)
+            continue
+        reached = np.array_equal(s, goal)
+        for a in seg[:h]:
+            if reached or int(a[0]) == kd.PAD_ID:
+                break
+            s, why = kd.apply(s, *kd.decode_action(a))
+            if why is not None:
+                break
+            reached = np.array_equal(s, goal)
+        out.append(not reached)
+    return np.array(out, dtype=bool)

@@ -134,3 +134,34 @@ def test_segment_classifier_targets_come_from_the_simulator():
     # matched: a demonstration's own segment reaches its subgoal in exactly its length
     assert (hd.rewards(np.arange(12)) == -hd.lengths).all()
     assert np.array_equal(to_bits(tok.hl_tokens).reshape(12, 11, 224), hd.hl.numpy())
+
+
+def test_exercise_6_check_accepts_the_reference_and_names_mistakes():
+    import importlib.util
+    from pathlib import Path
+    from chdlite.exercises_kitchen import check_unreached_segments
+    spec = importlib.util.spec_from_file_location("solutions", Path(__file__).parent.parent / "exercises" / "solutions.py")
+    sol = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sol)
+    assert check_unreached_segments(sol.unreached_segments)
+
+    def stub(subgoals, segments, h):
+        raise NotImplementedError("write it")
+
+    assert str(check_unreached_segments(stub)).startswith("NOT YET: not implemented yet")
+    never = check_unreached_segments(lambda s, g, h: np.zeros(len(g), dtype=bool))
+    assert not never and "does not reach" in never.message
+
+    ints = check_unreached_segments(lambda s, g, h: sol.unreached_segments(s, g, h).astype(int))
+    assert not ints and "bool" in ints.message
+
+
+def test_kitchen_case_counts_unreached_segments(cache):
+    from chdlite.kitchen_case import segment_rewards, unreached
+    cfg = configs.get("chd-kitchen-easy-single", **TINY)
+    planner = chdlite.train(cfg, progress=False)
+    p = problem(2)
+    plan = planner.plan(p.initial, p.goal, seed=3)
+    r = segment_rewards(planner.domain, plan)
+    assert r.shape == (10,) and ((r <= 0) & (r >= -(cfg.h + 1))).all()
+    assert unreached(planner.domain, plan) == int((r == -(cfg.h + 1)).sum())

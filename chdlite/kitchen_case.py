@@ -46,9 +46,10 @@ def unreached(domain, plan) -> int:
     return int((segment_rewards(domain, plan) <= -(domain.h + 1)).sum())
 
 
-def find_case(setting: str, scale: float, n_problems: int, budget: str, progress: bool = False) -> dict:
+def find_case(chd, setting: str, scale: float, n_problems: int) -> dict:
+    """Plan ``n_problems`` validation problems of ``setting`` with the kitchen CHD planner ``chd``,
+    feedback on (lambda_g = lambda_x = ``scale``) and off (lambda_g = 0); see the module docstring."""
     difficulty, task = setting.split("-")
-    chd = train_planner("chd", difficulty, task, budget, progress).planner
     coupled = chd.with_options(lambda_g=scale, lambda_x=scale)
     off = chd.with_options(lambda_g=0.0, lambda_x=scale)            # the LL -> HL feedback switched off
     dom = chd.domain
@@ -72,7 +73,7 @@ def find_case(setting: str, scale: float, n_problems: int, budget: str, progress
     n = len(counts["coupled"])
     summary = {name: {"mean": float(np.mean(v)), "se": float(np.std(v, ddof=1) / math.sqrt(n))}
                for name, v in counts.items()}
-    return {"setting": setting, "lambda": scale, "budget": budget, "problems": n, "val_seed": VAL_SEED,
+    return {"setting": setting, "lambda": scale, "budget": chd.cfg.budget, "problems": n, "val_seed": VAL_SEED,
             "config": plain(chd.cfg, strict=False), "unreached_segments": counts, "summary": summary,
             "paired": paired_difference(counts["coupled"], counts["feedback_off"]), "case": case}
 
@@ -93,7 +94,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     scale = args.scale if args.scale is not None else chosen_scale(args.results, args.setting)
-    out = find_case(args.setting, scale, args.problems, resolve_budget(args.budget))
+    difficulty, task = args.setting.split("-")
+    chd = train_planner("chd", difficulty, task, resolve_budget(args.budget), progress=True).planner
+    out = find_case(chd, args.setting, scale, args.problems)
     out["commit"], out["dirty"] = git_state()
     out["command"] = ["python -m chdlite.kitchen_case"] + list(argv if argv is not None else __import__("sys").argv[1:])
     write_json_atomic(args.out, out)

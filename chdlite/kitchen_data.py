@@ -27,7 +27,7 @@ import torch
 
 from chdlite.bits import N_BITS, to_bits
 from chdlite.envs import kitchen_domain as kd
-from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS
+from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, check_setting
 from chdlite.envs.kitchen_demos import Demonstration, demonstrations
 
 STATE_VALUES = kd.N_ROWS * 2 * N_BITS      # 224: one HL row
@@ -115,10 +115,7 @@ class KitchenDataConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.difficulty not in SETTINGS:
-            raise ValueError(f"difficulty must be one of {list(SETTINGS)}, got {self.difficulty!r}")
-        if self.task not in ("single", "multi"):
-            raise ValueError(f"task must be 'single' or 'multi', got {self.task!r}")
+        check_setting(self.difficulty, self.task)
         if isinstance(self.n_demos, bool) or not isinstance(self.n_demos, int) or self.n_demos < 1:
             raise ValueError(f"n_demos must be a positive integer, got {self.n_demos!r}")
 

@@ -165,3 +165,10 @@ def test_kitchen_case_counts_unreached_segments(cache):
     r = segment_rewards(planner.domain, plan)
     assert r.shape == (10,) and ((r <= 0) & (r >= -(cfg.h + 1))).all()
     assert unreached(planner.domain, plan) == int((r == -(cfg.h + 1)).sum())
+    from chdlite.kitchen_case import find_case
+    out = find_case(planner, "easy-single", 1.0, 4)
+    assert out["problems"] == 4 and len(out["unreached_segments"]["coupled"]) == 4
+    assert out["paired"]["n"] == 4
+    if out["case"] is not None:
+        moved = np.array(out["case"]["moved"])
+        assert moved.shape == (cfg.n_diffusion_steps + 1, 11) and not moved[0].any()

@@ -31,6 +31,14 @@ SETTINGS: Dict[str, dict] = {
     "hard": dict(demo_length=90, episode_steps=140, flat_horizon=128, ll_horizon=14, redundancy=0.65),
 }
 TASKS = ("single", "multi")
+
+
+def check_setting(difficulty: str, task: str) -> None:
+    """Raise ValueError naming a difficulty or task that is not one of the settings."""
+    if difficulty not in SETTINGS:
+        raise ValueError(f"difficulty must be one of {list(SETTINGS)}, got {difficulty!r}")
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {list(TASKS)}, got {task!r}")
 N_SUBGOALS = 10
 RESTING = ("Cabinet", "Counter", "Table")     # where the bowl, lid and shakers may end
 BOWL_OUT = ("Counter", "Table")               # the bowl must be out to be served into

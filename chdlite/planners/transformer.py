@@ -31,7 +31,7 @@ from torch import nn
 
 from chdlite.configs import resolve_budget
 from chdlite.envs import kitchen_domain as kd
-from chdlite.envs.kitchen import SETTINGS, Problem
+from chdlite.envs.kitchen import SETTINGS, Problem, check_setting
 from chdlite.kitchen_data import kitchen_dataset
 from chdlite.training import cached, fit, seed_everything
 
@@ -57,10 +57,7 @@ class TransformerConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.difficulty not in SETTINGS:
-            raise ValueError(f"difficulty must be one of {list(SETTINGS)}, got {self.difficulty!r}")
-        if self.task not in ("single", "multi"):
-            raise ValueError(f"task must be 'single' or 'multi', got {self.task!r}")
+        check_setting(self.difficulty, self.task)
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} must be divisible by n_heads {self.n_heads}")
 

@@ -24,6 +24,8 @@ demonstration's own segment arrives).
 """
 from __future__ import annotations
 
+import dataclasses
+
 from chdlite.configs import DiffuserConfig, HierConfig, get, register
 from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, TASKS
 from chdlite.kitchen_data import KitchenDataConfig
@@ -61,9 +63,8 @@ def live(kind: str, difficulty: str = "easy", task: str = "single"):
     are much weaker than the results file's; they show the pipeline, not its numbers."""
     data = KitchenDataConfig(difficulty, task, 600)
     base = f"{kind}-kitchen-{difficulty}-{task}"
-    if kind == "diffuser":
-        return get(base, "default", data=data, train_steps=400, name=f"{base}-live")
-    return get(base, "default", data=data, train_steps=400, cls_train_steps=300, name=f"{base}-live")
+    steps = {} if kind == "diffuser" else {"cls_train_steps": 300}
+    return dataclasses.replace(get(base, "default", data=data, train_steps=400, **steps), name=f"{base}-live")
 
 
 def names():

@@ -199,7 +199,7 @@ def run(settings: Sequence[str], planners: Sequence[str], episodes: int, budget:
             plans = planner.plan_batch(problems)
             row = score(problems, plans, difficulty, optimal)
             row.update(chosen)
-            seen = training_problems(task, planner.cfg.n_demos, planner.cfg.data_seed)
+            seen = training_problems(task, planner.n_demos, planner.data_seed)
             flags = np.array([p in seen for p in problems])
             done = np.array(row["completed"])
             row.update(seen_in_training=flags.tolist(), seen_share=float(flags.mean()),

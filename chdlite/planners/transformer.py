@@ -144,6 +144,7 @@ class TransformerPlanner:
 
     def __init__(self, cfg: TransformerConfig, net: GPT, payload=None):
         self.cfg, self.net, self.payload = cfg, net.eval(), payload or {}
+        self.n_demos, self.data_seed = cfg.n_demos, cfg.data_seed       # the problems it was trained on
 
     @classmethod
     def train(cls, cfg: TransformerConfig, retrain: bool = False, progress: bool = True) -> "TransformerPlanner":

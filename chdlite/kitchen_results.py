@@ -44,7 +44,9 @@ from chdlite.results import git_state, machine_info, paired_difference, write_js
 TRAIN_SEEDS = 100_000          # demonstrations use problem seeds below this
 VAL_SEED = 500_000
 TEST_SEED = 1_000_000
-PLANNERS = ("transformer", "diffuser", "bhd", "chd")
+PLANNERS = ("transformer", "diffuser", "bhd", "chd", "chd-hlx0")
+# "chd" is the paper's CHD (its LL reads the noisy subgoal pair, ll_subgoal_input="cond");
+# "chd-hlx0" the book's variant (chapter 5): BHD's LL fed the HL's clean estimate, coupled the same way
 GUIDANCE_GRID = (0.0, 0.1, 1.0, 10.0)
 SCHEMA = 1
 
@@ -134,6 +136,9 @@ def guidance_options(name: str, scale: float) -> dict:
     return {"lambda_g": scale} if name == "bhd" else {"lambda_g": scale, "lambda_x": scale}
 
 
+GUIDED = ("bhd", "chd", "chd-hlx0")
+
+
 def choose_guidance(name: str, planner: DiffusionOnTokens, difficulty: str, task: str, episodes: int):
     """(the planner at the scale of :data:`GUIDANCE_GRID` with the best mean completed sub-tasks on
     ``episodes`` validation problems, {scale: that mean})."""
@@ -153,10 +158,11 @@ def train_planner(name: str, difficulty: str, task: str, budget: str, progress: 
         if cfg.n_demos > TRAIN_SEEDS:
             raise ValueError(f"{cfg.n_demos} demonstrations would reach the validation seeds")
         return TransformerPlanner.train(cfg, progress=progress)
-    if name in ("diffuser", "bhd", "chd"):
+    if name in ("diffuser", "bhd", "chd", "chd-hlx0"):
         import chdlite
         from chdlite import configs
-        cfg = configs.get(f"{name}-kitchen-{difficulty}-{task}", budget)
+        variant = {"ll_subgoal_input": "hl_x0"} if name == "chd-hlx0" else {}
+        cfg = configs.get(f"{name.split('-')[0]}-kitchen-{difficulty}-{task}", budget, **variant)
         if cfg.data.seed + cfg.data.n_demos > TRAIN_SEEDS:
             raise ValueError(f"{cfg.data.n_demos} demonstrations would reach the validation seeds")
         return DiffusionOnTokens(chdlite.train(cfg, progress=progress))
@@ -191,7 +197,7 @@ def run(settings: Sequence[str], planners: Sequence[str], episodes: int, budget:
             planner = train_planner(planner_name, difficulty, task, budget, progress)
             trained = time.perf_counter() - t0
             chosen = {}
-            if planner_name in ("bhd", "chd"):
+            if planner_name in GUIDED:
                 planner, val = choose_guidance(planner_name, planner, difficulty, task, val_episodes)
                 chosen = {"guidance": guidance_options(planner_name, planner.cfg.lambda_g),
                           "validation_completed": {str(k): v for k, v in val.items()}}
@@ -226,6 +232,42 @@ def _pairs(entry: dict) -> None:
                        for i, a in enumerate(names) for b in names[i + 1:]}
 
 
+ORDERING = (("chd", "bhd"), ("bhd", "diffuser"), ("chd", "diffuser"), ("chd", "transformer"))
+
+
+def joined_rows(*files: dict, setting: str) -> dict:
+    """One setting's planner rows from several results files (e.g. the Transformer's and the
+    diffusion planners'), after checking that they scored the same test problems."""
+    rows, lengths = {}, None
+    for res in files:
+        entry = res["settings"][setting]
+        if lengths is not None and entry["optimal_length"] != lengths:
+            raise ValueError(f"{setting}: the files scored different test problems; they cannot be paired")
+        lengths = entry["optimal_length"]
+        for name, row in entry["planners"].items():
+            if name in rows:
+                raise ValueError(f"{setting}: planner {name!r} is in more than one file")
+            rows[name] = row
+    return rows
+
+
+def ordering(*files: dict, pairs=ORDERING) -> dict:
+    """{setting: {"a - b": paired difference of completed sub-tasks (mean, se, n), with
+    ``resolved`` = "a" / "b" / None (the mean beyond two standard errors, or not)}} over the
+    settings every file holds: the paper's ordering CHD > BHD > Diffuser, tested on our numbers."""
+    common = [n for n in setting_names() if all(n in f["settings"] for f in files)]
+    out = {}
+    for name in common:
+        rows = joined_rows(*files, setting=name)
+        out[name] = {}
+        for a, b in pairs:
+            if a in rows and b in rows:
+                d = paired_difference(rows[a]["completed"], rows[b]["completed"])
+                d["resolved"] = a if d["mean"] > 2 * d["se"] else b if d["mean"] < -2 * d["se"] else None
+                out[name][f"{a} - {b}"] = d
+    return out
+
+
 def table(results: dict) -> str:
     lines = [f"{'setting':14s} {'planner':12s} {'completed':>14s} {'paper':>12s} {'infeasible':>10s} {'repetition':>10s}"]
     for name, e in results["settings"].items():
@@ -240,20 +282,35 @@ def table(results: dict) -> str:
 
 
 def merge(paths: Sequence[Path]) -> dict:
-    """Join result files of disjoint settings run side by side (same budget, episodes and commit)."""
+    """Join result files run side by side: disjoint settings, or the same setting with disjoint
+    planners scored on the same test problems (same schema, budget, episodes and test seed). Files
+    of different commits may be joined; each planner row then keeps its own ``commit`` and the
+    file lists them all in ``commits``."""
     parts = [json.loads(Path(p).read_text()) for p in paths]
     first = parts[0]
-    for key in ("schema", "budget", "episodes", "test_seed", "commit"):
+    for key in ("schema", "budget", "episodes", "test_seed"):
         values = {json.dumps(p.get(key)) for p in parts}
         if len(values) > 1:
             raise ValueError(f"cannot merge: the files differ in {key!r} ({sorted(values)})")
+    commits = sorted({p["commit"] for p in parts})
     out = dict(first, command=[c for p in parts for c in [" ".join(p["command"])]], settings={},
-               dirty=any(p.get("dirty") for p in parts))
+               dirty=any(p.get("dirty") for p in parts), commits=commits)
     for p in parts:
         for name, entry in p["settings"].items():
-            if name in out["settings"]:
-                raise ValueError(f"cannot merge: setting {name} is in more than one file")
-            out["settings"][name] = entry
+            if len(commits) > 1:
+                for row in entry["planners"].values():
+                    row.setdefault("commit", p["commit"])
+            if name not in out["settings"]:
+                out["settings"][name] = entry
+                continue
+            have = out["settings"][name]
+            if have["optimal_length"] != entry["optimal_length"]:
+                raise ValueError(f"cannot merge: setting {name} was scored on other test problems in another file")
+            both = set(have["planners"]) & set(entry["planners"])
+            if both:
+                raise ValueError(f"cannot merge: setting {name} has planner(s) {sorted(both)} in more than one file")
+            have["planners"].update(entry["planners"])
+            _pairs(have)
     out["settings"] = {n: out["settings"][n] for n in setting_names() if n in out["settings"]}
     return out
 

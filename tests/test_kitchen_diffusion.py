@@ -76,8 +76,16 @@ def test_a_kitchen_chd_refuses_an_ll_that_would_inpaint_states(cache):
     cfg = configs.get("chd-kitchen-easy-single", **TINY)
     planner = chdlite.train(cfg, progress=False)
     with pytest.raises(ValueError, match="hold no state"):
-        planner.with_options(**{}).__class__(dataclasses.replace(cfg, ll_subgoal_input="hl_x0"), planner.hl,
-                                             planner.ll, planner.normalizer, planner.classifiers)
+        type(planner)(dataclasses.replace(cfg, ll_subgoal_input="cond+inpaint"), planner.hl, planner.ll,
+                      planner.normalizer, planner.classifiers)
+    # the book's "hl_x0" variant needs no inpainting here: BHD's LL reads the HL's clean estimate
+    # as its cond vector, and shares BHD's checkpoint
+    bhd = chdlite.train(configs.get("bhd-kitchen-easy-single", **TINY), progress=False)
+    variant = chdlite.train(dataclasses.replace(cfg, ll_subgoal_input="hl_x0"), progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(variant.ll.state_dict().values(), bhd.ll.state_dict().values()))
+    p = problem(1)
+    plan = variant.plan(p.initial, p.goal, seed=0)
+    assert plan.subgoals.shape == (11, kd.N_ROWS, 2) and plan.info["segments"].shape == (10, cfg.h, 2)
     hd = hier_data(dataclasses.replace(cfg, ll_subgoal_input="cond+inpaint"))
     with pytest.raises(ValueError, match="hold no state"):
         noisy_pair_ll_batch(dataclasses.replace(cfg, ll_subgoal_input="cond+inpaint"),

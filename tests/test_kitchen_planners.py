@@ -72,8 +72,9 @@ def test_merge_joins_disjoint_settings_and_refuses_mismatches(tmp_path):
     import json
     base = {"schema": R.SCHEMA, "budget": "default", "episodes": 5, "test_seed": R.TEST_SEED, "commit": "abc",
             "dirty": False, "command": ["python -m chdlite.kitchen_results", "--settings", "x"]}
-    a = dict(base, settings={"hard-single": {"planners": {}}})
-    b = dict(base, settings={"easy-single": {"planners": {}}})
+    row = lambda *c: {"completed": list(c)}
+    a = dict(base, settings={"hard-single": {"optimal_length": [5, 6], "planners": {"bhd": row(1, 2)}}})
+    b = dict(base, settings={"easy-single": {"optimal_length": [4, 4], "planners": {"bhd": row(3, 3)}}})
     pa, pb = tmp_path / "a.json", tmp_path / "b.json"
     pa.write_text(json.dumps(a))
     pb.write_text(json.dumps(b))
@@ -84,4 +85,15 @@ def test_merge_joins_disjoint_settings_and_refuses_mismatches(tmp_path):
         R.merge([pa, pb])
     pb.write_text(json.dumps(a))
     with pytest.raises(ValueError, match="more than one file"):
+        R.merge([pa, pb])
+    # the same setting with other planners on the same problems joins, even from another commit
+    c = dict(base, commit="def", settings={"hard-single": {"optimal_length": [5, 6], "planners": {"chd": row(2, 4)}}})
+    pb.write_text(json.dumps(c))
+    merged = R.merge([pa, pb])
+    hard = merged["settings"]["hard-single"]
+    assert set(hard["planners"]) == {"bhd", "chd"} and merged["commits"] == ["abc", "def"]
+    assert hard["planners"]["chd"]["commit"] == "def" and hard["paired"]["bhd - chd"]["mean"] == -1.5
+    c["settings"]["hard-single"]["optimal_length"] = [5, 7]
+    pb.write_text(json.dumps(c))
+    with pytest.raises(ValueError, match="other test problems"):
         R.merge([pa, pb])

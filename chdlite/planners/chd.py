@@ -93,8 +93,8 @@ class CHDPlanner(H.HierPlanner):
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
         self._concurrent: Optional[Concurrent] = None
-        if self.cfg.ll_subgoal_input != "cond":
-            self.layout.require_row_states(f"ll_subgoal_input={self.cfg.ll_subgoal_input!r}")
+        if self.cfg.ll_subgoal_input == "cond+inpaint":
+            self.layout.require_row_states("ll_subgoal_input='cond+inpaint'")
 
     def to(self, device) -> "CHDPlanner":
         super().to(device)
@@ -135,9 +135,9 @@ class CHDPlanner(H.HierPlanner):
         if mode == "cond":
             return d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
         if mode == "hl_x0":
-            tau_x = with_segment_endpoints(tau_x, g0_hat, self.layout)
+            tau_x = self._endpoints_from(tau_x, g0_hat)
             post = d.p_mean_variance(self.ll_net()(tau_x, tt, *self.ll_cond(g0_hat)), tau_x, tt)
-            post.mean = with_segment_endpoints(post.mean, g0_hat, self.layout)
+            post.mean = self._endpoints_from(post.mean, g0_hat)
             return post
         tau_x = with_segment_endpoints(tau_x, tau_g_in, self.layout)
         post = d.p_mean_variance(self.ll_output(tau_x, tt, tau_g), tau_x, tt)
@@ -176,11 +176,20 @@ class CHDPlanner(H.HierPlanner):
         out_null = net(tau_x, tt, self.ll_null_cond(tau_x.shape[0]))
         return out_null + w * (out - out_null)
 
+    def _endpoints_from(self, tau_x: Tensor, tau_g: Tensor) -> Tensor:
+        """``"hl_x0"``: tau_x with its segments' endpoint states set to the pairs of tau_g; unchanged
+        where rows hold no state (the kitchen: there the pairs reach BHD's LL as its cond vector only)."""
+        if self.layout.row_states is None:
+            return tau_x
+        return with_segment_endpoints(tau_x, tau_g, self.layout)
+
     def _finish(self, tau_g: Tensor, tau_x: Tensor) -> Tensor:
         """tau^x_0; with ``"cond+inpaint"`` / ``"hl_x0"`` its endpoints are set to the subgoals tau^g_0,
         the values that condition the last LL step (so the segments join exactly, as in BHD)."""
-        if self.cfg.ll_subgoal_input in ("cond+inpaint", "hl_x0"):
+        if self.cfg.ll_subgoal_input == "cond+inpaint":
             return with_segment_endpoints(tau_x, tau_g, self.layout)
+        if self.cfg.ll_subgoal_input == "hl_x0":
+            return self._endpoints_from(tau_x, tau_g)
         return tau_x
 
     # -- the coupled classifier -----------------------------------------------------------------

@@ -1,0 +1,60 @@
+"""The committed kitchen results files: consistent with themselves and with each other, and the
+paper's ordering (CHD > BHD > Diffuser) and the Transformer's repetition traps computed from them.
+
+These read the files, whatever their numbers; the chapter (07) states the reading and guards it.
+"""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chdlite import kitchen_results as R
+
+RESULTS = Path(__file__).parent.parent / "results"
+TRANSFORMER = json.loads((RESULTS / "kitchen-default.json").read_text())
+DIFFUSION = json.loads((RESULTS / "kitchen-diffusion-default.json").read_text())
+
+
+def test_the_two_files_scored_the_same_test_problems():
+    assert DIFFUSION["episodes"] == TRANSFORMER["episodes"] and DIFFUSION["test_seed"] == TRANSFORMER["test_seed"]
+    assert DIFFUSION["settings"], "the diffusion file holds no setting"
+    for name in DIFFUSION["settings"]:
+        rows = R.joined_rows(TRANSFORMER, DIFFUSION, setting=name)      # raises on other problems
+        assert set(rows) == {"transformer", "diffuser", "bhd", "chd"}
+        assert all(len(r["completed"]) == DIFFUSION["episodes"] for r in rows.values())
+
+
+def test_rows_agree_with_their_episodes_and_the_guidance_with_its_validation():
+    for name, e in DIFFUSION["settings"].items():
+        for p, row in e["planners"].items():
+            c = np.array(row["completed"])
+            assert row["mean"] == pytest.approx(c.mean()) and row["se"] == pytest.approx(c.std(ddof=1) / math.sqrt(len(c)))
+            assert ((0 <= c) & (c <= 10)).all()
+            if p in ("bhd", "chd"):
+                val = {float(k): v for k, v in row["validation_completed"].items()}
+                assert set(val) == set(DIFFUSION["guidance_grid"])
+                best = max(val, key=lambda sc: (val[sc], -sc))
+                assert row["guidance"]["lambda_g"] == best
+                if p == "chd":
+                    assert row["guidance"]["lambda_x"] == best
+
+
+def test_the_stored_paired_differences_are_the_episodes_differences():
+    for name, e in DIFFUSION["settings"].items():
+        for key, d in e["paired"].items():
+            a, b = key.split(" - ")
+            diff = np.array(e["planners"][a]["completed"]) - np.array(e["planners"][b]["completed"])
+            assert d["mean"] == pytest.approx(diff.mean()) and d["n"] == len(diff)
+
+
+def test_the_papers_ordering_on_our_numbers():
+    """CHD > BHD > Diffuser (Table 1) is reported per setting as a paired difference; the
+    'resolved' flag follows the two-standard-error rule."""
+    out = R.ordering(TRANSFORMER, DIFFUSION)
+    assert set(out) == set(DIFFUSION["settings"])
+    for name, d in out.items():
+        for key, v in d.items():
+            want = key.split(" - ")[0] if v["mean"] > 2 * v["se"] else key.split(" - ")[1] if v["mean"] < -2 * v["se"] else None
+            assert v["resolved"] == want

@@ -1,7 +1,7 @@
 """One drawn case for chapter 07: an LL segment that cannot reach its subgoal, and what the
 coupling does about it.
 
-    python -m chdlite.kitchen_case --setting easy-single --out results/kitchen-case-default.json
+    python -m chdlite.kitchen_case --setting easy-single --planner chd-hlx0 --out results/kitchen-case-default.json
 
 BHD's HL never sees the LL, so a subgoal its LL cannot reach stays where the HL put it. CHD's HL
 is moved, at every round, by the gradient of the segment classifier (Eqs. 10-11), which scores
@@ -78,25 +78,28 @@ def find_case(chd, setting: str, scale: float, n_problems: int) -> dict:
             "paired": paired_difference(counts["coupled"], counts["feedback_off"]), "case": case}
 
 
-def chosen_scale(results_path: Path, setting: str) -> float:
-    """CHD's guidance scale as the results file chose it on validation problems."""
+def chosen_scale(results_path: Path, setting: str, planner: str = "chd") -> float:
+    """A CHD planner's guidance scale as the results file chose it on validation problems."""
     res = json.loads(results_path.read_text())
-    return float(res["settings"][setting]["planners"]["chd"]["guidance"]["lambda_g"])
+    return float(res["settings"][setting]["planners"][planner]["guidance"]["lambda_g"])
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m chdlite.kitchen_case", description=__doc__.splitlines()[0])
     ap.add_argument("--setting", default="easy-single")
+    ap.add_argument("--planner", default="chd", choices=("chd", "chd-hlx0"),
+                    help="the paper's CHD, or the book's variant (BHD's LL fed the HL's clean estimate)")
     ap.add_argument("--scale", type=float, default=None, help="CHD's lambda (default: the results file's choice)")
     ap.add_argument("--results", type=Path, default=Path("results/kitchen-diffusion-default.json"))
     ap.add_argument("--problems", type=int, default=40)
     ap.add_argument("--budget", default=None)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    scale = args.scale if args.scale is not None else chosen_scale(args.results, args.setting)
+    scale = args.scale if args.scale is not None else chosen_scale(args.results, args.setting, args.planner)
     difficulty, task = args.setting.split("-")
-    chd = train_planner("chd", difficulty, task, resolve_budget(args.budget), progress=True).planner
+    chd = train_planner(args.planner, difficulty, task, resolve_budget(args.budget), progress=True).planner
     out = find_case(chd, args.setting, scale, args.problems)
+    out["planner"] = args.planner
     out["commit"], out["dirty"] = git_state()
     out["command"] = ["python -m chdlite.kitchen_case"] + list(argv if argv is not None else __import__("sys").argv[1:])
     write_json_atomic(args.out, out)

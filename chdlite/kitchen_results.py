@@ -232,7 +232,8 @@ def _pairs(entry: dict) -> None:
                        for i, a in enumerate(names) for b in names[i + 1:]}
 
 
-ORDERING = (("chd", "bhd"), ("bhd", "diffuser"), ("chd", "diffuser"), ("chd", "transformer"))
+ORDERING = (("chd", "bhd"), ("bhd", "diffuser"), ("chd", "diffuser"), ("chd", "transformer"), ("chd-hlx0", "bhd"),
+            ("chd-hlx0", "chd"))
 
 
 def joined_rows(*files: dict, setting: str) -> dict:

@@ -22,7 +22,7 @@ def test_the_two_files_scored_the_same_test_problems():
     assert DIFFUSION["settings"], "the diffusion file holds no setting"
     for name in DIFFUSION["settings"]:
         rows = R.joined_rows(TRANSFORMER, DIFFUSION, setting=name)      # raises on other problems
-        assert set(rows) == {"transformer", "diffuser", "bhd", "chd"}
+        assert set(rows) == {"transformer", "diffuser", "bhd", "chd", "chd-hlx0"}
         assert all(len(r["completed"]) == DIFFUSION["episodes"] for r in rows.values())
 
 
@@ -32,12 +32,12 @@ def test_rows_agree_with_their_episodes_and_the_guidance_with_its_validation():
             c = np.array(row["completed"])
             assert row["mean"] == pytest.approx(c.mean()) and row["se"] == pytest.approx(c.std(ddof=1) / math.sqrt(len(c)))
             assert ((0 <= c) & (c <= 10)).all()
-            if p in ("bhd", "chd"):
+            if p in R.GUIDED:
                 val = {float(k): v for k, v in row["validation_completed"].items()}
                 assert set(val) == set(DIFFUSION["guidance_grid"])
                 best = max(val, key=lambda sc: (val[sc], -sc))
                 assert row["guidance"]["lambda_g"] == best
-                if p == "chd":
+                if p != "bhd":
                     assert row["guidance"]["lambda_x"] == best
 
 

@@ -57,14 +57,17 @@ def kitchen_hier(kind: str, difficulty: str, task: str, budget: str) -> HierConf
 
 
 def live(kind: str, difficulty: str = "easy", task: str = "single"):
-    """The small configs that chapter 07 and exercise 6 train live, about two minutes for all
-    three planners on 2 cores: the default configs with 600 demonstrations and 400 steps per
-    component (300 for the classifiers), one twelfth of the default's training. Plans from them
-    are much weaker than the results file's; they show the pipeline, not its numbers."""
-    data = KitchenDataConfig(difficulty, task, 600)
+    """The small configs that chapter 07 and exercise 6 train live, about a minute for all three
+    planners on 2 cores: 400 demonstrations, 300 steps per component (200 for the classifiers),
+    and networks of width 32 (16 for Diffuser) instead of the default's 128 / 64 / 32. Plans from
+    them are much weaker than the results file's; they show the pipeline, not its numbers."""
+    data = KitchenDataConfig(difficulty, task, 400)
     base = f"{kind}-kitchen-{difficulty}-{task}"
-    steps = {} if kind == "diffuser" else {"cls_train_steps": 300}
-    return dataclasses.replace(get(base, "default", data=data, train_steps=400, **steps), name=f"{base}-live")
+    if kind == "diffuser":
+        small = {"dim": 16}
+    else:
+        small = {"cls_train_steps": 200, "hl_dim": 32, "ll_dim": 32}
+    return dataclasses.replace(get(base, "default", data=data, train_steps=300, **small), name=f"{base}-live")
 
 
 def names():

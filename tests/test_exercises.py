@@ -17,6 +17,7 @@ import torch
 import chdlite
 from chdlite import exercises as E
 from chdlite.exercises_alg2 import check_coupled_round
+from chdlite.exercises_kitchen import check_unreached_segments
 
 REPO = Path(__file__).resolve().parents[1]
 EX = REPO / "exercises"
@@ -27,6 +28,7 @@ NOTEBOOKS = {
     "async_schedule": ("ex3_sync_vs_async", E.check_async_schedule),
     "lambda_sweep": ("ex4_lambda_sweep", E.check_lambda_sweep),
     "coupled_round": ("ex5_coupled_round", check_coupled_round),
+    "unreached_segments": ("ex6_kitchen_feedback", check_unreached_segments),
 }
 
 
@@ -51,7 +53,7 @@ def _stub(notebook: str, name: str):
     return namespace[name]
 
 
-# ---------------------------------------------------------------- all five
+# ---------------------------------------------------------------- all six
 
 @pytest.mark.parametrize("name", sorted(NOTEBOOKS))
 def test_reference_solution_passes(name):

@@ -170,10 +170,12 @@ class KitchenDomain:
         self.difficulty = difficulty
         self.h = SETTINGS[difficulty]["ll_horizon"]
         self.flat_horizon = SETTINGS[difficulty]["flat_horizon"]
-        self.state_dim, self.action_dim = KITCHEN_STATE_DIM, KITCHEN_ACTION_DIM
-        self.pair_dim = 2 * KITCHEN_STATE_DIM
-        self.constant_state_bits = _object_bit_mask()
         self.layout = kitchen_layout()
+
+    @property
+    def constant_state_bits(self) -> torch.Tensor:
+        """[224] bool: the object-token bits, the same in every state (``layout.known``)."""
+        return self.layout.known
 
     def endpoints(self, obs, goal, device="cpu") -> Tuple[torch.Tensor, torch.Tensor]:
         """The analog bits of an initial state ``obs`` and a terminal state ``goal`` (domain
@@ -259,9 +261,8 @@ def _first_pad(segment: np.ndarray) -> int:
 
 def kitchen_layout() -> Layout:
     """The kitchen's rows: a state is 224 bits (its object tokens known), an LL row one action of
-    16 bits, no state in it; segments follow each other without a shared row."""
-    return Layout(state_dim=KITCHEN_STATE_DIM, row_dim=KITCHEN_ACTION_DIM, row_states=None,
-                  shared_endpoints=False, known=_object_bit_mask())
+    16 bits, no state in it (``KitchenDomain.hier_plan`` joins the segments at their [PAD]s)."""
+    return Layout(state_dim=KITCHEN_STATE_DIM, row_dim=KITCHEN_ACTION_DIM, row_states=None, known=_object_bit_mask())
 
 
 def _object_bit_mask() -> torch.Tensor:

@@ -41,15 +41,12 @@ class Layout:
 
     ``state_dim``: one HL row (a subgoal state); ``row_dim``: one LL (or flat) row;
     ``row_states``: the slice of an LL row that holds its state, or None where rows hold no state
-    (the kitchen's rows are actions); ``shared_endpoints``: whether segment i's last row is
-    segment i+1's first (maze: yes, the segments meet at a state; kitchen: no, they follow each
-    other action after action); ``known``: the state values that are the same in every state of
+    (the kitchen's rows are actions); ``known``: the state values that are the same in every state of
     the domain (the kitchen's object tokens), which the HL inpaints at every subgoal, or None."""
 
     state_dim: int
     row_dim: int
     row_states: Optional[slice]
-    shared_endpoints: bool
     known: Optional[Tensor] = None        # [state_dim] bool: values every state shares, or None
 
     def known_pair(self) -> Optional[Tensor]:
@@ -70,7 +67,7 @@ class Layout:
         return self.row_states
 
 
-MAZE = Layout(state_dim=4, row_dim=6, row_states=slice(0, 4), shared_endpoints=True)
+MAZE = Layout(state_dim=4, row_dim=6, row_states=slice(0, 4))
 
 
 def transitions(demos) -> np.ndarray:
@@ -89,16 +86,14 @@ def endpoint_pairs(tau_x: Tensor, layout: Layout = MAZE) -> Tensor:
     return torch.cat([tau_x[:, 0, st], tau_x[:, -1, st]], dim=-1)
 
 
-def join_segments(tau_x: Tensor, n_segments: int, layout: Layout = MAZE) -> Tensor:
-    """Join segments into one plan: [B * N, h, D] -> [B, L, D].
+def join_segments(tau_x: Tensor, n_segments: int) -> Tensor:
+    """Join maze segments without duplicate endpoints: [B * N, h, D] -> [B, N (h-1) + 1, D].
 
-    With shared endpoints (the maze) segment i contributes its first h - 1 states (the steps it
-    owns, as in ``data.segment_rewards``) and the last segment also its final state, L = N (h-1)
-    + 1; without (the kitchen) the segments follow each other, L = N h."""
+    Segment i contributes its first h - 1 states (the steps it owns, as in
+    ``data.segment_rewards``); the last segment also contributes its final state. (Kitchen
+    segments share no row; ``KitchenDomain.hier_plan`` joins them at their [PAD]s.)"""
     BN, h, D = tau_x.shape
     x = tau_x.reshape(BN // n_segments, n_segments, h, D)
-    if not layout.shared_endpoints:
-        return x.reshape(x.shape[0], n_segments * h, D)
     body = x[:, :, :-1].reshape(x.shape[0], n_segments * (h - 1), D)
     return torch.cat([body, x[:, -1, -1:]], dim=1)
 

@@ -20,6 +20,7 @@ from typing import Callable, Dict, Optional, Tuple
 
 from chdlite.data import SEGMENT_REWARDS
 from chdlite.envs.maps import ENV_IDS
+from chdlite.self_conditioning import check_supported
 
 BUDGETS = ("default", "full")
 # bump when a change to the code makes old checkpoints of the same config invalid
@@ -71,7 +72,14 @@ class DiffuserConfig(TrajectoryConfig):
     """The flat Diffuser planner (Janner et al. 2022) and its training recipe."""
 
     endpoint_cond: bool = False    # also feed the inpainted start and goal to every layer (see diffuser.py)
+    # Analog Bits' self-conditioning (chdlite.self_conditioning); left out of the cache key when
+    # off, so the models trained before the option existed keep their names
+    self_condition: bool = field(default=False, metadata={"omit_at_default": True})
     kind: str = "diffuser"
+
+    def __post_init__(self):
+        if self.self_condition:
+            check_supported(self.name, self.predict)
 
 
 @dataclass(frozen=True)
@@ -242,6 +250,8 @@ class HierConfig:
     ``cls_mismatch`` (with the "subgoal" reward: the probability that a segment classifier
     training example shows another window's pair, scored by ``data.reward_to_subgoal``; this
     book's mechanism, not the paper's),
+    ``self_condition`` (HL and LL: Analog Bits' self-conditioning, :mod:`chdlite.self_conditioning`;
+    needs ``predict="x0"``, refuses ``ll_resample`` > 1 and ``ll_guidance_weight`` != 1),
     ``model_format``.
     """
 
@@ -281,6 +291,7 @@ class HierConfig:
     segment_reward: str = _model("goal", key=(CLS,), derived=True)   # "goal" (App. E.1) | "subgoal" (App. D.4)
     cls_mismatch: float = _model(0.0, key=(CLS,), derived=True)   # segment classifier: P(another window's pair)
     model_format: int = _model(MODEL_FORMAT)
+    self_condition: bool = _model(False, key=(HL, LL), derived=True)   # Analog Bits' self-conditioning
     # -- sampling only (never part of a cache key) --
     classifier: str = _sampling("segment")     # "none" | "hl" | "segment" | "trajectory"
     lambda_g: float = _sampling(1.0)           # HL guidance scale (0: no LL -> HL feedback in CHD)
@@ -337,6 +348,9 @@ class HierConfig:
             raise ValueError(f"ll_resample must be an integer >= 1, got {self.ll_resample!r}")
         if not math.isfinite(self.ll_guidance_weight):
             raise ValueError(f"ll_guidance_weight must be finite, got {self.ll_guidance_weight}")
+        if self.self_condition:
+            check_supported(self.name, self.predict, ll_guidance_weight=self.ll_guidance_weight != 1.0,
+                            ll_resample=self.ll_resample > 1)
         if self.ll_guidance_weight != 1.0 and self.ll_cond_dropout == 0:
             raise ValueError(f"ll_guidance_weight {self.ll_guidance_weight} needs an LL that also learned "
                              "without its pair: train with ll_cond_dropout > 0")
@@ -376,12 +390,14 @@ class HierConfig:
 
     def derived_key_entries(self, component: str, mode: Optional[str] = None) -> dict:
         """The key entries computed from the ``derived`` fields (and the classifier ``mode``)."""
+        # self_condition enters a key only when on, so the models trained before it existed keep theirs
+        sc = {"self_condition": True} if self.self_condition else {}
         if component == LL:
-            return {"ll_input": self.ll_input, "cond_vector": self.ll_cond_vector}
+            return {"ll_input": self.ll_input, "cond_vector": self.ll_cond_vector, **sc}
         if component == HL:
             # replace the shared entries, so hl_lr == lr names the same model as hl_lr None
             lr, steps = self.hl_optimisation
-            return {"lr": lr, "train_steps": steps}
+            return {"lr": lr, "train_steps": steps, **sc}
         if component == CLS:
             # the HL classifier always regresses the window's return (steps before the goal)
             out = {"mode": mode, "goal_input": bool(self.cls_goal_input) and mode == "segment"}

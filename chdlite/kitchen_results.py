@@ -44,9 +44,12 @@ from chdlite.results import git_state, machine_info, paired_difference, write_js
 TRAIN_SEEDS = 100_000          # demonstrations use problem seeds below this
 VAL_SEED = 500_000
 TEST_SEED = 1_000_000
-PLANNERS = ("transformer", "diffuser", "bhd", "chd", "chd-hlx0")
 # "chd" is the paper's CHD (its LL reads the noisy subgoal pair, ll_subgoal_input="cond");
-# "chd-hlx0" the book's variant (chapter 5): BHD's LL fed the HL's clean estimate, coupled the same way
+# "chd-hlx0" the book's variant (chapter 5): BHD's LL fed the HL's clean estimate, coupled the same way;
+# "-sc": the planner with Analog Bits' self-conditioning on every chain (an option, not the default)
+VARIANTS = {"chd-hlx0": {"ll_subgoal_input": "hl_x0"}, "diffuser-sc": {"self_condition": True},
+            "bhd-sc": {"self_condition": True}, "chd-sc": {"self_condition": True}}
+PLANNERS = ("transformer", "diffuser", "bhd", "chd", "chd-hlx0", "diffuser-sc", "bhd-sc", "chd-sc")
 GUIDANCE_GRID = (0.0, 0.1, 1.0, 10.0)
 SCHEMA = 1
 
@@ -133,10 +136,10 @@ class DiffusionOnTokens:
 
 def guidance_options(name: str, scale: float) -> dict:
     """The sampling fields one guidance scale sets: BHD's lambda_g, CHD's lambda_g = lambda_x."""
-    return {"lambda_g": scale} if name == "bhd" else {"lambda_g": scale, "lambda_x": scale}
+    return {"lambda_g": scale} if name.split("-")[0] == "bhd" else {"lambda_g": scale, "lambda_x": scale}
 
 
-GUIDED = ("bhd", "chd", "chd-hlx0")
+GUIDED = ("bhd", "chd", "chd-hlx0", "bhd-sc", "chd-sc")
 
 
 def choose_guidance(name: str, planner: DiffusionOnTokens, difficulty: str, task: str, episodes: int):
@@ -158,11 +161,10 @@ def train_planner(name: str, difficulty: str, task: str, budget: str, progress: 
         if cfg.n_demos > TRAIN_SEEDS:
             raise ValueError(f"{cfg.n_demos} demonstrations would reach the validation seeds")
         return TransformerPlanner.train(cfg, progress=progress)
-    if name in ("diffuser", "bhd", "chd", "chd-hlx0"):
+    if name in PLANNERS:
         import chdlite
         from chdlite import configs
-        variant = {"ll_subgoal_input": "hl_x0"} if name == "chd-hlx0" else {}
-        cfg = configs.get(f"{name.split('-')[0]}-kitchen-{difficulty}-{task}", budget, **variant)
+        cfg = configs.get(f"{name.split('-')[0]}-kitchen-{difficulty}-{task}", budget, **VARIANTS.get(name, {}))
         if cfg.data.seed + cfg.data.n_demos > TRAIN_SEEDS:
             raise ValueError(f"{cfg.data.n_demos} demonstrations would reach the validation seeds")
         return DiffusionOnTokens(chdlite.train(cfg, progress=progress))
@@ -233,7 +235,7 @@ def _pairs(entry: dict) -> None:
 
 
 ORDERING = (("chd", "bhd"), ("bhd", "diffuser"), ("chd", "diffuser"), ("chd", "transformer"), ("chd-hlx0", "bhd"),
-            ("chd-hlx0", "chd"))
+            ("chd-hlx0", "chd"), ("diffuser-sc", "diffuser"), ("bhd-sc", "bhd"), ("chd-sc", "chd"))
 
 
 def joined_rows(*files: dict, setting: str) -> dict:
@@ -319,7 +321,8 @@ def merge(paths: Sequence[Path]) -> dict:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m chdlite.kitchen_results", description=__doc__.splitlines()[0])
     ap.add_argument("--settings", nargs="+", default=setting_names(), choices=setting_names())
-    ap.add_argument("--planners", nargs="+", default=list(PLANNERS), choices=list(PLANNERS))
+    ap.add_argument("--planners", nargs="+", default=list(PLANNERS[:5]), choices=list(PLANNERS),
+                    help="default: the five of the table (the -sc self-conditioned ones are an ablation)")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--val-episodes", type=int, default=20, help="validation problems per guidance scale")
     ap.add_argument("--budget", default=None)

@@ -105,19 +105,22 @@ class TemporalUnet(nn.Module):
         transition_dim: D, features per time step (state + action).
         dim: base channel count; level k has ``dim * dim_mults[k]`` channels.
         cond_dim: size of an optional flat condition vector (0: none).
+        in_dim: features per input step, if not D (2 D for a self-conditioned network, which also
+            reads its previous estimate: :mod:`chdlite.self_conditioning`); the output has D.
     """
 
     def __init__(self, horizon: int, transition_dim: int, dim: int = 32, dim_mults: Sequence[int] = (1, 2, 4),
-                 cond_dim: int = 0, kernel_size: int = 5, n_groups: int = 8):
+                 cond_dim: int = 0, kernel_size: int = 5, n_groups: int = 8, in_dim: Optional[int] = None):
         super().__init__()
         down = 2 ** (len(dim_mults) - 1)
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.horizon, self.transition_dim = horizon, transition_dim
+        self.in_dim = transition_dim if in_dim is None else int(in_dim)
         # a horizon that the stride-2 levels cannot halve exactly (5 HL subgoals, say) is
         # padded at the end by repeating the last step, and the output is cropped back
         self.padded_horizon = -(-horizon // down) * down
-        dims = [transition_dim] + [dim * m for m in dim_mults]
+        dims = [self.in_dim] + [dim * m for m in dim_mults]
         self.embed = _Embedding(dim, cond_dim)
         self.downs = nn.ModuleList()
         self.ups = nn.ModuleList()
@@ -142,7 +145,7 @@ class TemporalUnet(nn.Module):
                                    nn.Conv1d(dims[1], transition_dim, 1))
 
     def forward(self, x: Tensor, t: Tensor, cond: Optional[Tensor] = None) -> Tensor:
-        _check_x(x, self.horizon, self.transition_dim, "TemporalUnet")
+        _check_x(x, self.horizon, self.in_dim, "TemporalUnet")
         e = self.embed(t, cond, x.shape[0])
         h = x.transpose(1, 2)
         pad = self.padded_horizon - self.horizon

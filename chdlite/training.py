@@ -198,10 +198,15 @@ def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapsh
 
 def config_to_dict(config) -> dict:
     """A dataclass config, or a dict that holds dataclasses (a component's cache key), as plain
-    JSON-able data."""
+    JSON-able data; a field marked ``omit_at_default`` is left out while it holds its default."""
     def plain(v):
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
-            return dataclasses.asdict(v)
+            out = dataclasses.asdict(v)
+            # an option added after models were cached stays out of their key while it is off
+            for f in dataclasses.fields(v):
+                if f.metadata.get("omit_at_default") and getattr(v, f.name) == f.default:
+                    del out[f.name]
+            return out
         if isinstance(v, dict):
             return {k: plain(x) for k, x in v.items()}
         return v

@@ -11,7 +11,7 @@ is inpainted and the start and goal states reach the network only as its cond ve
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 
@@ -21,6 +21,7 @@ from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import MAZE, for_config, layout_for, transitions
 from chdlite.guidance import Inpaint
 from chdlite.nets import TemporalUnet
+from chdlite.self_conditioning import SelfConditionedChain, training_denoiser
 from chdlite.training import cached, fit, seed_everything
 
 
@@ -31,7 +32,8 @@ def build(cfg: DiffuserConfig):
         raise ValueError(f"{cfg.name}: this domain's rows hold no state, so the start and goal can only reach "
                          "the network as its cond vector; keep endpoint_cond=True")
     net = TemporalUnet(cfg.horizon, lay.row_dim, dim=cfg.dim, dim_mults=cfg.dim_mults,
-                       cond_dim=lay.pair_dim if cfg.endpoint_cond else 0)
+                       cond_dim=lay.pair_dim if cfg.endpoint_cond else 0,
+                       in_dim=2 * lay.row_dim if cfg.self_condition else None)
     return net, GaussianDiffusion.for_config(cfg)
 
 
@@ -53,8 +55,9 @@ def endpoint_vector(start: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     return torch.cat([start, goal], dim=-1)
 
 
-def make_denoiser(net: TemporalUnet, cfg: DiffuserConfig, vec: torch.Tensor):
-    """f(x_t, t) for the sampler and the loss.
+def make_denoiser(net: Callable, cfg: DiffuserConfig, vec: torch.Tensor):
+    """f(x_t, t) for the sampler and the loss, from the network (or, with ``cfg.self_condition``,
+    its self-conditioned wrapper: :mod:`chdlite.self_conditioning`).
 
     With ``cfg.endpoint_cond`` the network also receives the inpainted start and goal as a flat
     vector added to its time embedding. This is our addition to Diffuser, not the paper's: a pure
@@ -112,7 +115,8 @@ class DiffuserPlanner:
         g = torch.Generator().manual_seed(int(seed))
         cond, vec = self.endpoints(obs, goal_xy)
         shape = (1, self.horizon, self.layout.row_dim)
-        out = self.diffusion.sample(make_denoiser(self.net, self.cfg, vec), shape, generator=g, condition=cond,
+        net = SelfConditionedChain(self.net, self.diffusion.T) if self.cfg.self_condition else self.net
+        out = self.diffusion.sample(make_denoiser(net, self.cfg, vec), shape, generator=g, condition=cond,
                                     return_frames=return_frames)
         x0, frames = out if return_frames else (out, None)
         return self.domain.flat_plan(x0[0], None if frames is None else frames[:, 0])
@@ -177,7 +181,8 @@ def _train(cfg: DiffuserConfig, progress: bool = True) -> dict:
     def loss_fn(step, g):
         x0, start, goal = data.batch(cfg.batch_size, g)
         cond = endpoint_condition(start, goal, cfg.horizon, lay)
-        denoiser = make_denoiser(net, cfg, endpoint_vector(start, goal))
+        f = training_denoiser(net, g) if cfg.self_condition else net
+        denoiser = make_denoiser(f, cfg, endpoint_vector(start, goal))
         return {"loss": diffusion.training_loss(denoiser, x0, generator=g, condition=cond)}
 
     res = fit({"net": net}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,

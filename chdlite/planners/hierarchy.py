@@ -27,6 +27,7 @@ from chdlite.guidance import ValueGuide
 from chdlite.hierarchical_data import (MAZE, hier_data, inpainting_ll_batch, noisy_pair_ll_batch,
                                        plan_endpoint_condition, subgoal_pairs)
 from chdlite.nets import TemporalUnet
+from chdlite.self_conditioning import SelfConditionedChain, training_denoiser
 from chdlite.training import cached, fit, seed_everything
 
 Tensor = torch.Tensor
@@ -35,16 +36,19 @@ Tensor = torch.Tensor
 # ----------------------------------------------------------------------------- networks
 def build_hl(cfg: HierConfig) -> TemporalUnet:
     """HL denoiser eps/x0_theta_g(tau^g_t, t): a temporal U-Net over the K subgoals [B, K, 4]
-    (the kitchen's: [B, 11, 224])."""
-    return TemporalUnet(cfg.n_subgoals, layout_for(cfg).state_dim, dim=cfg.hl_dim, dim_mults=cfg.hl_dim_mults)
+    (the kitchen's: [B, 11, 224]); with ``cfg.self_condition`` it also reads its previous estimate."""
+    D = layout_for(cfg).state_dim
+    return TemporalUnet(cfg.n_subgoals, D, dim=cfg.hl_dim, dim_mults=cfg.hl_dim_mults,
+                        in_dim=2 * D if cfg.self_condition else None)
 
 
 def build_ll(cfg: HierConfig) -> TemporalUnet:
     """LL denoiser over one segment [B, h, 6] (kitchen: [B, h, 16]); with ``cfg.ll_cond_vector`` it
     also reads a subgoal pair [B, 8] ([B, 448]) as its cond vector (CHD's noisy pair, or BHD's
     clean one)."""
-    return TemporalUnet(cfg.h, layout_for(cfg).row_dim, dim=cfg.ll_dim, dim_mults=cfg.ll_dim_mults,
-                        cond_dim=ll_cond_dim(cfg))
+    D = layout_for(cfg).row_dim
+    return TemporalUnet(cfg.h, D, dim=cfg.ll_dim, dim_mults=cfg.ll_dim_mults, cond_dim=ll_cond_dim(cfg),
+                        in_dim=2 * D if cfg.self_condition else None)
 
 
 def ll_cond_dim(cfg: HierConfig) -> int:
@@ -97,7 +101,8 @@ def _train_hl(cfg: HierConfig, progress: bool) -> dict:
     def loss_fn(step, g):
         g0 = hd.subgoals(hd.draw_starts(cfg.batch_size, g))
         cond = domain.hl_condition(g0[:, 0], g0[:, -1], cfg.n_subgoals)
-        return {"loss_g": d.training_loss(hl, g0, generator=g, condition=cond)}
+        f = training_denoiser(hl, g) if cfg.self_condition else hl
+        return {"loss_g": d.training_loss(f, g0, generator=g, condition=cond)}
 
     lr, steps = cfg.hl_optimisation
     res = fit({"hl": hl}, loss_fn, steps=steps, lr=lr, generator=gen, ema_decay=cfg.ema_decay,
@@ -120,7 +125,8 @@ def _train_ll(cfg: HierConfig, progress: bool) -> dict:
         else:
             x0, t, pair, cond = noisy_pair_ll_batch(cfg, d, hd, cfg.ll_batch_size, g)
         extra = () if pair is None else (pair,)
-        return {"loss_x": d.training_loss(lambda x, tt: ll(x, tt, *extra), x0, generator=g, condition=cond, t=t)}
+        f = training_denoiser(ll, g) if cfg.self_condition else ll
+        return {"loss_x": d.training_loss(lambda x, tt: f(x, tt, *extra), x0, generator=g, condition=cond, t=t)}
 
     res = fit({"ll": ll}, loss_fn, steps=cfg.train_steps, lr=cfg.lr, generator=gen, ema_decay=cfg.ema_decay,
               desc=f"train {cfg.name} LL", progress=progress, lr_warmup=cfg.lr_warmup,
@@ -220,6 +226,7 @@ class HierPlanner:
         self.payloads = payloads or {}
         self.hooks: Dict[str, Callable] = {k: v for k, v in hooks.items() if v is not None}
         self._traced: Dict[str, nn.Module] = {}
+        self._chains: Dict[str, SelfConditionedChain] = {}
         if cfg.classifier != "none" and cfg.classifier not in self.classifiers:
             raise ValueError(f"config asks for classifier {cfg.classifier!r} but it was not loaded; "
                              f"use with_options(classifier=...) or train(cfg)")
@@ -283,27 +290,41 @@ class HierPlanner:
 
     # -- helpers for plan() ---------------------------------------------------------------------
     def hl_net(self) -> Callable:
-        """The HL denoiser to call in plan(): traced for [1, K, 4] inputs when ``cfg.trace``."""
-        if not self.cfg.trace:
-            return self.hl
-        if "hl" not in self._traced:
-            K = self.cfg.n_subgoals
-            self._traced["hl"] = trace_network(self.hl, torch.zeros(1, K, self.layout.state_dim, device=self.device),
-                                               levels(1, 1, self.device))
-        return self._traced["hl"]
+        """The HL denoiser to call in plan(): traced for [1, K, 4] inputs when ``cfg.trace``; with
+        ``cfg.self_condition``, this planner's HL :class:`SelfConditionedChain` around it."""
+        net = self.hl
+        if self.cfg.trace:
+            if "hl" not in self._traced:
+                K = self.cfg.n_subgoals
+                self._traced["hl"] = trace_network(self.hl, torch.zeros(1, K, self.hl.in_dim, device=self.device),
+                                                   levels(1, 1, self.device))
+            net = self._traced["hl"]
+        return self._chain("hl", net)
 
     def ll_net(self) -> Callable:
         """The LL denoiser to call in plan(): traced for [N, h, 6] inputs (and the [N, 8] cond
-        vector where the LL reads one) when ``cfg.trace``."""
-        if not self.cfg.trace:
-            return self.ll
-        if "ll" not in self._traced:
-            c = self.cfg
-            example = torch.zeros(1, c.n_subgoals, self.layout.state_dim, device=self.device)
-            ex = [torch.zeros(c.n_segments, c.h, self.layout.row_dim, device=self.device),
-                  levels(1, c.n_segments, self.device), *self.ll_cond(example)]
-            self._traced["ll"] = trace_network(self.ll, *ex)
-        return self._traced["ll"]
+        vector where the LL reads one) when ``cfg.trace``; self-conditioned as :meth:`hl_net`."""
+        net = self.ll
+        if self.cfg.trace:
+            if "ll" not in self._traced:
+                c = self.cfg
+                example = torch.zeros(1, c.n_subgoals, self.layout.state_dim, device=self.device)
+                ex = [torch.zeros(c.n_segments, c.h, self.ll.in_dim, device=self.device),
+                      levels(1, c.n_segments, self.device), *self.ll_cond(example)]
+                self._traced["ll"] = trace_network(self.ll, *ex)
+            net = self._traced["ll"]
+        return self._chain("ll", net)
+
+    def _chain(self, level: str, net: Callable) -> Callable:
+        """``net`` itself, or (``cfg.self_condition``) the level's chain, kept across this planner's
+        calls so that each step reads the previous one's estimate (a plan's first step, t = T,
+        starts the chain over)."""
+        if not self.cfg.self_condition:
+            return net
+        chain = self._chains.get(level)
+        if chain is None or chain.net is not net:
+            chain = self._chains[level] = SelfConditionedChain(net, self.diffusion.T)
+        return chain
 
     def ll_cond(self, tau_g: Tensor) -> tuple:
         """The LL's extra inputs for subgoals tau_g [1, K, 4]: ``(pairs [N, 8],)`` where the LL

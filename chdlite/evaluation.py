@@ -21,6 +21,7 @@ from chdlite.cache import atomic_write, cache_dir, config_hash
 from chdlite.envs.expert import WaypointExpert
 from chdlite.envs.maps import MazeLayout
 from chdlite.envs.maze import PHYSICS_VERSION, PymunkMazeEnv
+from chdlite.envs.pointmaze import PointMazeD4RL
 from chdlite.planners.base import Plan
 
 D4RL_REF = {"umaze": (23.85, 161.86), "medium": (13.13, 277.39), "large": (6.7, 273.99)}
@@ -147,8 +148,8 @@ def _episode_limit(env, max_steps):
 
 def _unwrap(env) -> PymunkMazeEnv:
     u = getattr(env, "unwrapped", env)
-    if not isinstance(u, PymunkMazeEnv):
-        raise ValueError(f"evaluation runs on chdlite's PymunkMazeEnv, got {type(u).__name__}")
+    if not isinstance(u, (PymunkMazeEnv, PointMazeD4RL)):
+        raise ValueError(f"evaluation runs on chdlite's PymunkMazeEnv or PointMazeD4RL, got {type(u).__name__}")
     return u
 
 

@@ -296,8 +296,9 @@ def run(jobs: Iterable[Tuple[str, str]], load_planner: Callable[[str, str], obje
         seed: int = 0, methods: Sequence[str] = METHODS, chd_options: Optional[dict] = None,
         ablations: bool = False, reference: bool = True, out=None, meta: Optional[dict] = None,
         progress: bool = True, evaluate_fn: Optional[Callable] = None, prior: Optional[dict] = None,
-        isolation: Sequence[dict] = ()) -> dict:
-    """Evaluate ``methods`` on every (maze, task) of ``jobs`` on the same seeded episodes.
+        isolation: Sequence[dict] = (), world: str = "pymunk") -> dict:
+    """Evaluate ``methods`` on every (maze, task) of ``jobs`` on the same seeded episodes, in
+    ``world`` (:data:`chdlite.worlds.WORLDS`: the pymunk twin or MuJoCo PointMaze).
 
     Args:
         jobs: (maze, task) pairs, maze in :data:`MAZES`, task in :data:`TASKS`.
@@ -326,8 +327,8 @@ def run(jobs: Iterable[Tuple[str, str]], load_planner: Callable[[str, str], obje
     """
     from tqdm import tqdm
 
-    from chdlite.envs import ENV_IDS
     from chdlite.evaluation import evaluate, reference_returns
+    from chdlite.worlds import env_id as world_env_id
 
     evaluate_fn = evaluate if evaluate_fn is None else evaluate_fn
     jobs = [tuple(j) for j in jobs]
@@ -336,7 +337,7 @@ def run(jobs: Iterable[Tuple[str, str]], load_planner: Callable[[str, str], obje
     t_start = time.perf_counter()
     results = {"schema": SCHEMA, "complete": False, **(meta or {}),
                "seed": int(seed), "episodes": int(episodes), "methods": list(methods),
-               "jobs": [list(j) for j in jobs], "chd_options": jsonable(chd_options),
+               "jobs": [list(j) for j in jobs], "world": world, "chd_options": jsonable(chd_options),
                "ablations": list(ABLATIONS) if ablations else [], "reference": bool(reference),
                "started": _now(), "finished": None, "wall_seconds": None, "runs": [], "paired": []}
     results.setdefault("torch_threads", _torch_threads())
@@ -363,7 +364,7 @@ def run(jobs: Iterable[Tuple[str, str]], load_planner: Callable[[str, str], obje
         for maze, task in bar:
             if (maze, task) in kept:
                 continue
-            env_id = ENV_IDS[maze]
+            env_id = world_env_id(maze, world)
             if reference:   # once per (maze, task), so no method's eval_seconds includes it
                 bar.set_postfix_str(f"{maze}/{task}: reference")
                 reference_returns(env_id, episodes, seed, task=task, progress=progress)
@@ -442,7 +443,7 @@ def _check_run_args(jobs, episodes, seed, methods, chd_options, ablations):
                          f"{', '.join(HierConfig.SAMPLING_FIELDS)}")
 
 
-RESUME_FIELDS = ("budget", "seed", "episodes", "methods", "ablations", "chd_options", "reference")
+RESUME_FIELDS = ("budget", "seed", "episodes", "methods", "ablations", "chd_options", "reference", "world")
 
 
 def resumable(path, want: dict) -> Optional[dict]:
@@ -453,10 +454,11 @@ def resumable(path, want: dict) -> Optional[dict]:
     if not Path(path).exists():
         return None
     prior = load(path)
-    diff = [k for k in RESUME_FIELDS if jsonable(prior.get(k)) != jsonable(want.get(k))]
+    recorded = {"world": "pymunk", **prior}          # files from before --world scored the twin
+    diff = [k for k in RESUME_FIELDS if jsonable(recorded.get(k)) != jsonable(want.get(k))]
     if diff:
         raise ResultsError(f"cannot resume {path}: it was run with other {diff} "
-                           f"({', '.join(f'{k}={prior.get(k)!r}' for k in diff)}); use another --out")
+                           f"({', '.join(f'{k}={recorded.get(k)!r}' for k in diff)}); use another --out")
     drift = config_drift(prior)
     if drift:
         raise ResultsError(f"cannot resume {path}: the registered configs changed since it was written "
@@ -684,6 +686,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="maze2d (fixed goal) and/or multi2d (random goals) (default: both)")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), metavar="METHOD",
                    help=f"methods, from {', '.join(METHODS)} (default: all)")
+    p.add_argument("--world", choices=("pymunk", "pointmaze"), default="pymunk",
+                   help="score in the pymunk twin (default) or in gymnasium-robotics' MuJoCo PointMaze")
     p.add_argument("--episodes", type=_positive_int, default=100, help="episodes per (maze, task), >= 1")
     p.add_argument("--seed", type=int, default=0, help="episode k uses seed + k (default 0)")
     p.add_argument("--out", default=None, help="JSON path (default results/<budget>.json)")
@@ -756,13 +760,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     summaries = [isolation_lib.summary(Path(f)) for f in args.isolation]
     check_isolation(summaries, args.budget, args.seed, args.episodes)
     want = {"budget": args.budget, "seed": args.seed, "episodes": args.episodes, "methods": args.methods,
+            "world": args.world,
             "ablations": list(ABLATIONS) if args.ablations else [], "chd_options": args.chd_options,
             "reference": not args.no_reference}
     prior = resumable(args.out, want) if args.resume else None
     results = run(jobs, trained_planners(args.budget, progress=progress), episodes=args.episodes,
                   seed=args.seed, methods=args.methods, chd_options=args.chd_options,
                   ablations=args.ablations, reference=not args.no_reference, out=args.out, meta=meta,
-                  progress=progress, prior=prior, isolation=summaries)
+                  progress=progress, prior=prior, isolation=summaries, world=args.world)
     print(table(results))
     print(f"\nwrote {args.out}")
     return 0

@@ -7,6 +7,10 @@ Importing this package registers the Gymnasium ids
     chdlite/PymunkMaze-Medium-v0  (600 steps)
     chdlite/PymunkMaze-Large-v0   (800 steps)
 
+    chdlite/PointMaze-UMaze-v0    (gymnasium-robotics' MuJoCo PointMaze scored as D4RL Maze2D,
+    chdlite/PointMaze-Medium-v0    chdlite.envs.pointmaze; same step limits)
+    chdlite/PointMaze-Large-v0
+
     chdlite/Kitchen-Easy-v0       (100 actions)
     chdlite/Kitchen-Medium-v0     (120 actions)
     chdlite/Kitchen-Hard-v0       (140 actions)
@@ -23,6 +27,7 @@ from chdlite.envs.maps import (ENV_IDS, EPISODE_STEPS, GOAL_CELLS, MAPS, MAZE_NA
                                get_layout)
 from chdlite.envs.maze import GOAL_THRESHOLD, PymunkMazeEnv
 from chdlite.envs import kitchen as _kitchen
+from chdlite.envs import pointmaze as _pointmaze
 
 
 def _register() -> None:
@@ -36,6 +41,7 @@ def _register() -> None:
 
 _register()
 _kitchen._register()
+_pointmaze.register()
 
 __all__ = ["ENV_IDS", "EPISODE_STEPS", "GOAL_CELLS", "GOAL_THRESHOLD", "MAPS", "MAZE_NAMES",
            "MazeLayout", "PymunkMazeEnv", "WaypointExpert", "get_layout"]

@@ -1,0 +1,141 @@
+"""gymnasium-robotics PointMaze (MuJoCo), the maintained successor of D4RL Maze2D, behind the
+interface of the pymunk twin, so that every chdlite planner and evaluation runs on it unchanged.
+
+``PointMazeD4RL`` wraps ``PointMaze_<Maze>-v3`` and makes it score like D4RL Maze2D:
+
+* the goal is the exact centre of the goal cell (PointMaze adds ±0.25 noise to it);
+* the reward is D4RL's sparse one, 1 when the ball is within 0.5 of that centre (PointMaze: 0.45
+  of its noisy goal), and ``info["success"]`` is the same test;
+* the start position gets U(±0.1) noise (PointMaze: ±0.25) and the start velocity N(0, 0.1)
+  (PointMaze: none), as D4RL's reset does;
+* the episode never terminates (``continuing_task`` with the goal kept); the registered ids add
+  D4RL's time limits (300 / 600 / 800 steps);
+* ``task="multi2d"`` draws the goal cell per reset from the free cells, as the twin does.
+
+It has the attributes the evaluation reads from a twin (``layout``, ``task``, ``goal``,
+``goal_cell``, ``reset_cell``, ``fixed_goal_cell``) and the twin's reset options
+(``reset_cell``, ``goal_cell``). Registered as ``chdlite/PointMaze-{UMaze,Medium,Large}-v0``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+
+from chdlite.envs.maps import EPISODE_STEPS, get_layout
+from chdlite.envs.maze import _OPTION_KEYS, GOAL_THRESHOLD, TASKS, nonnegative_float
+
+POINTMAZE_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}
+ENV_IDS = {"umaze": "chdlite/PointMaze-UMaze-v0", "medium": "chdlite/PointMaze-Medium-v0",
+           "large": "chdlite/PointMaze-Large-v0"}
+
+
+class PointMazeD4RL(gym.Env):
+    """PointMaze scored as D4RL Maze2D (see the module docstring).
+
+    Args:
+        maze_map: "umaze" / "medium" / "large" (PointMaze's own maps, the same grids as the twin's).
+        task: "maze2d" (D4RL's fixed goal cell) or "multi2d" (a random free goal cell per reset).
+        position_noise_range: start position noise, U(±range) on x and y (D4RL: 0.1).
+        velocity_noise: standard deviation of the start velocity (D4RL: 0.1).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, maze_map: str = "umaze", task: str = "maze2d", position_noise_range: float = 0.1,
+                 velocity_noise: float = 0.1):
+        if maze_map not in POINTMAZE_IDS:
+            raise ValueError(f"PointMaze has the maps {list(POINTMAZE_IDS)}, got {maze_map!r}")
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; valid tasks are {list(TASKS)}")
+        import gymnasium_robotics  # noqa: F401  (registers PointMaze)
+
+        gym.register_envs(gymnasium_robotics)
+        self.layout, self.task = get_layout(maze_map), task
+        self.position_noise_range = nonnegative_float(position_noise_range, "position_noise_range")
+        self.velocity_noise = nonnegative_float(velocity_noise, "velocity_noise")
+        self._inner = gym.make(POINTMAZE_IDS[maze_map], continuing_task=True, reset_target=False).unwrapped
+        self._inner.position_noise_range = self.position_noise_range
+        self.observation_space = self._inner.observation_space
+        self.action_space = self._inner.action_space
+        self.goal_cell = self.layout.goal_cell
+        self.goal = self.layout.cell_to_xy(self.goal_cell)
+        self.reset_cell = None
+        self._needs_reset = True
+
+    @property
+    def fixed_goal_cell(self):
+        """The maze2d goal cell (D4RL's)."""
+        return self.layout.goal_cell
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        super().reset(seed=seed)
+        options = {} if options is None else options
+        if not isinstance(options, dict):
+            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+        unknown = sorted(set(options) - set(_OPTION_KEYS), key=str)
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(_OPTION_KEYS)}")
+        lay, rng = self.layout, self.np_random
+        if options.get("goal_cell") is not None:
+            self.goal_cell = lay.check_cell(options["goal_cell"], "goal_cell")
+        elif self.task == "maze2d":
+            self.goal_cell = lay.goal_cell
+        else:
+            self.goal_cell = lay.free_cells[int(rng.integers(len(lay.free_cells)))]
+        if options.get("reset_cell") is not None:
+            self.reset_cell = lay.check_cell(options["reset_cell"], "reset_cell")
+        else:
+            self.reset_cell = lay.free_cells[int(rng.integers(len(lay.free_cells)))]
+        self.goal = lay.cell_to_xy(self.goal_cell)
+        # the inner env draws the start noise from its own generator, seeded from ours
+        inner_seed = int(rng.integers(2 ** 31))
+        self._inner.reset(seed=inner_seed, options={"reset_cell": np.array(self.reset_cell),
+                                                    "goal_cell": np.array(self.goal_cell)})
+        point = self._inner.point_env
+        qvel = rng.normal(0.0, self.velocity_noise, size=2) if self.velocity_noise > 0 else np.zeros(2)
+        point.set_state(point.data.qpos.copy(), qvel)
+        self._needs_reset = False
+        obs = self._obs(np.concatenate([point.data.qpos[:2], point.data.qvel[:2]]))
+        return obs, self._info(obs)
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0):
+            # the twin refuses such actions too; MuJoCo would clip them silently
+            raise ValueError(f"action must be a finite [2] array in [-1, 1], got {action!r}")
+        inner_obs, *_ = self._inner.step(a.astype(np.float32))
+        obs = self._obs(inner_obs["observation"])
+        info = self._info(obs)
+        return obs, 1.0 if info["success"] else 0.0, False, False, info
+
+    def _obs(self, state) -> dict:
+        state = np.asarray(state, dtype=np.float64)
+        return {"observation": state.copy(), "achieved_goal": state[:2].copy(),
+                "desired_goal": np.asarray(self.goal, dtype=np.float64).copy()}
+
+    def _info(self, obs) -> dict:
+        x, y = obs["achieved_goal"]
+        dist = math.hypot(x - float(self.goal[0]), y - float(self.goal[1]))
+        return {"success": dist <= GOAL_THRESHOLD, "distance": dist}
+
+    @property
+    def state(self) -> np.ndarray:
+        """Current (x, y, vx, vy), shape [4] float64 (a copy)."""
+        d = self._inner.point_env.data
+        return np.concatenate([d.qpos[:2], d.qvel[:2]]).astype(np.float64)
+
+    def close(self):
+        self._inner.close()
+
+
+def register() -> None:
+    for maze, env_id in ENV_IDS.items():
+        if env_id in gym.registry:
+            continue
+        gym.register(id=env_id, entry_point="chdlite.envs.pointmaze:PointMazeD4RL",
+                     max_episode_steps=EPISODE_STEPS[maze], kwargs={"maze_map": maze})

@@ -1,0 +1,92 @@
+"""MuJoCo PointMaze behind the twin's interface (chdlite.envs.pointmaze), the results command's
+--world, and the paired world gap (chdlite.worlds): short episodes, no training."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import chdlite  # noqa: F401  (registers the ids)
+from chdlite import results as R
+from chdlite.envs.maps import get_layout
+from chdlite.evaluation import ExpertPlanner, episode_setups, evaluate
+from chdlite.worlds import env_id, world_gap
+
+POINTMAZE = "chdlite/PointMaze-UMaze-v0"
+
+
+@pytest.fixture(autouse=True)
+def tmp_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "cache"))
+
+
+def test_the_registered_env_passes_gymnasiums_checker_and_keeps_d4rls_time_limit():
+    env = gym.make(POINTMAZE)
+    assert env.spec.max_episode_steps == 300
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_reset_puts_the_ball_near_the_cell_centre_and_the_goal_exactly_at_its_centre():
+    env = gym.make(POINTMAZE).unwrapped
+    lay = get_layout("umaze")
+    obs, info = env.reset(seed=4, options={"reset_cell": (3, 1)})
+    assert np.array_equal(obs["desired_goal"], lay.cell_to_xy(lay.goal_cell))     # no goal noise
+    assert np.all(np.abs(obs["observation"][:2] - lay.cell_to_xy((3, 1))) <= 0.1 + 1e-9)
+    assert np.any(obs["observation"][2:] != 0.0)                                   # D4RL's start velocity
+    again, _ = env.reset(seed=4, options={"reset_cell": (3, 1)})
+    assert np.array_equal(again["observation"], obs["observation"])                # seeded
+    _, r, terminated, truncated, info = env.step(np.zeros(2))
+    assert r == float(info["success"]) and not terminated and not truncated
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"start": (3, 1)})
+    with pytest.raises(ValueError, match=r"in \[-1, 1\]"):
+        env.step(np.array([1.5, 0.0]))
+    env.close()
+
+
+def test_multi2d_draws_a_seeded_goal_away_from_the_start():
+    lay = get_layout("medium")
+    a = episode_setups(lay, "multi2d", 20, seed=7)
+    assert a == episode_setups(lay, "multi2d", 20, seed=7)
+    assert all(start != goal for _, start, goal in a)
+    assert len({goal for _, _, goal in a}) > 5                                     # the goal moves
+    env = gym.make("chdlite/PointMaze-Medium-v0", task="multi2d").unwrapped
+    goals = set()
+    for k in range(6):
+        obs, _ = env.reset(seed=k)
+        goals.add(env.goal_cell)
+        assert np.array_equal(obs["desired_goal"], lay.cell_to_xy(env.goal_cell))
+    assert len(goals) > 1
+    env.close()
+
+
+def test_the_expert_reaches_the_goal_in_both_worlds_on_the_same_episodes():
+    lay = get_layout("umaze")
+    scores = {w: evaluate(ExpertPlanner(lay), env_id("umaze", w), episodes=2, seed=3, reference=False,
+                          progress=False) for w in ("pymunk", "pointmaze")}
+    assert np.array_equal(scores["pymunk"].start_cells, scores["pointmaze"].start_cells)
+    assert scores["pointmaze"].success.all() and scores["pymunk"].success.all()
+    # the same plan tracked in the two simulators: the returns differ by a few steps, not more
+    assert np.all(np.abs(scores["pointmaze"].returns - scores["pymunk"].returns) < 30)
+
+
+def test_results_world_option_and_the_paired_gap():
+    load = lambda method, maze: ExpertPlanner(get_layout(maze))
+    kw = dict(episodes=2, seed=0, methods=("bhd",), reference=False, progress=False)
+    twin = R.run([("umaze", "maze2d")], load, **kw)
+    real = R.run([("umaze", "maze2d")], load, world="pointmaze", **kw)
+    assert twin["world"] == "pymunk" and real["world"] == "pointmaze"
+    assert real["runs"][0]["env_id"] == POINTMAZE
+    (row,) = world_gap(twin, real)
+    d = row["success"]["pointmaze - pymunk"]
+    assert d["n"] == 2 and d["mean"] == pytest.approx(row["success"]["pointmaze"] - row["success"]["pymunk"])
+    assert set(row) >= {"d4rl_score", "success"}
+    with pytest.raises(ValueError, match="pymunk file and a pointmaze file"):
+        world_gap(real, twin)
+    other = R.run([("umaze", "maze2d")], load, world="pointmaze", **dict(kw, seed=5))
+    with pytest.raises(ValueError, match="different episodes"):
+        world_gap(twin, other)
+    with pytest.raises(ValueError, match="unknown world"):
+        env_id("umaze", "mujoco")

@@ -207,10 +207,11 @@ def episode_setups(layout: MazeLayout, task: str, episodes: int, seed: int,
                    exclude_goal_cell: bool = True, start_cells=None, fixed_goal=None) -> list:
     """``[(seed_k, start_cell, goal_cell)]`` for k < episodes, from ``default_rng(seed + k)``.
 
-    The goal is ``fixed_goal`` for maze2d and a uniformly random free cell for multi2d; the
-    start is uniform over ``start_cells`` (default: all free cells), without the goal cell when
+    The goal is ``fixed_goal`` for maze2d and uniform over ``layout.goal_cells`` for multi2d (all
+    free cells unless the grid marks some); the start is uniform over ``start_cells`` (default:
+    ``layout.reset_cells``), without the goal cell when
     ``exclude_goal_cell`` (D4RL itself allows a start in the goal cell)."""
-    pool = layout.free_cells if start_cells is None else \
+    pool = layout.reset_cells if start_cells is None else \
         [layout.check_cell(c, "start cell") for c in start_cells]
     if not pool:
         raise ValueError("start_cells is empty")
@@ -220,7 +221,7 @@ def episode_setups(layout: MazeLayout, task: str, episodes: int, seed: int,
         if task == "maze2d":
             goal = fixed_goal
         else:
-            goal = layout.free_cells[int(rng.integers(len(layout.free_cells)))]
+            goal = layout.goal_cells[int(rng.integers(len(layout.goal_cells)))]
         cand = [c for c in pool if c != goal] if exclude_goal_cell else list(pool)
         if not cand:
             raise ValueError(f"no start cell left for goal {goal} once the goal cell is excluded; "

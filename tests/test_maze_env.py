@@ -10,7 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import chdlite.envs as envs
-from chdlite.envs import ENV_IDS, EPISODE_STEPS, GOAL_CELLS, MAPS, PymunkMazeEnv, get_layout
+from chdlite.envs import ENV_IDS, EPISODE_STEPS, GOAL_CELLS, MAPS, MazeLayout, PymunkMazeEnv, get_layout
 from chdlite.envs.maze import RADIUS, VEL_LIMIT
 
 MAZES = list(MAPS)
@@ -62,7 +62,8 @@ def test_shortest_path_is_a_bfs_path():
 @pytest.mark.parametrize("grid, message", [
     ([[1, 1, 1], [1, 0, 1, 1], [1, 1, 1]], "not rectangular"),
     ([[1, 1, 1, 1], [1, 0, 2, 1], [1, 1, 1, 1]], "0 (free) or 1"),
-    ([[1, 1, 1, 1], [1, 0, "g", 1], [1, 1, 1, 1]], "markers"),
+    ([[1, 1, 1, 1], [1, 0, "x", 1], [1, 1, 1, 1]], "markers"),
+    ([[1, 1, 1, 1], [1, 0, 0, 1], [1, 1, "g", 1]], "surrounded by walls"),
     ([[1, 1, 1, 1], [0, 0, 0, 1], [1, 1, 1, 1]], "surrounded by walls"),
     ([[1, 1, 1], [1, 0, 1], [1, 1, 1]], "at least 2 free cells"),
     ([[1, 1, 1, 1, 1], [1, 0, 1, 0, 1], [1, 1, 1, 1, 1]], "not connected"),
@@ -78,6 +79,31 @@ def test_unknown_maze_name_lists_valid_ones():
         get_layout("hard")
     with pytest.raises(ValueError, match="unknown maze name"):
         PymunkMazeEnv("hard")
+
+
+def test_pointmaze_markers_choose_the_goals_and_starts():
+    # the U-maze as gymnasium-robotics would write it with D4RL's goal marked
+    grid = [[1, 1, 1, 1, 1], [1, "g", 0, 0, 1], [1, 1, 1, 0, 1], [1, "r", "r", 0, 1], [1, 1, 1, 1, 1]]
+    lay = get_layout(grid)
+    assert lay.goal_cell == (1, 1) and lay.goal_cells == [(1, 1)]
+    assert lay.reset_cells == [(3, 1), (3, 2)] and len(lay.free_cells) == 7
+    assert np.array_equal(lay.grid, get_layout("umaze").grid)
+    env = PymunkMazeEnv(grid)                            # no goal_cell= needed
+    starts = set()
+    for k in range(12):
+        env.reset(seed=k)
+        assert env.goal_cell == (1, 1)
+        starts.add(env.reset_cell)
+    assert starts == {(3, 1), (3, 2)}
+    # several goal cells: multi2d draws among them; maze2d needs the fixed one named
+    two = [[1, 1, 1, 1, 1], [1, "c", 0, "g", 1], [1, 1, 1, 1, 1]]
+    assert get_layout(two).goal_cell is None and get_layout(two).reset_cells == [(1, 1)]
+    env = PymunkMazeEnv(two, task="multi2d")
+    assert {(env.reset(seed=k), env.goal_cell)[1] for k in range(12)} == {(1, 1), (1, 3)}
+    with pytest.raises(ValueError, match="goal_cell"):
+        PymunkMazeEnv(two)
+    with pytest.raises(ValueError, match="not one of the grid's goal cells"):
+        MazeLayout(two, goal_cell=(1, 2))
 
 
 def test_custom_grid_env():

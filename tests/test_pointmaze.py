@@ -90,3 +90,16 @@ def test_results_world_option_and_the_paired_gap():
         world_gap(twin, other)
     with pytest.raises(ValueError, match="unknown world"):
         env_id("umaze", "mujoco")
+
+
+def test_a_map_written_for_pointmaze_runs_in_both_worlds_unchanged():
+    from chdlite.envs.maze import PymunkMazeEnv
+    from chdlite.envs.pointmaze import PointMazeD4RL
+
+    grid = [[1, 1, 1, 1, 1, 1], [1, "r", 0, 0, "g", 1], [1, 1, 1, 1, 1, 1]]
+    for env in (PymunkMazeEnv(grid), PointMazeD4RL(grid)):
+        obs, _ = env.reset(seed=0)
+        assert env.goal_cell == (1, 4) and env.reset_cell == (1, 1)
+        assert np.array_equal(obs["desired_goal"], env.layout.cell_to_xy((1, 4)))
+        assert np.all(np.abs(obs["observation"][:2] - env.layout.cell_to_xy((1, 1))) <= 0.1 + 1e-9)
+        env.close()

@@ -1,7 +1,11 @@
 """The D4RL Maze2D maps and a small helper for cells, coordinates and shortest paths.
 
-Grids are the 0/1 lists gymnasium-robotics uses (``gymnasium_robotics.envs.maze.maps``):
-``1`` is a wall, ``0`` is free; rows are ``i`` (top to bottom), columns ``j``.
+Grids are the lists gymnasium-robotics uses (``gymnasium_robotics.envs.maze.maps``): ``1`` is a
+wall, ``0`` is free; rows are ``i`` (top to bottom), columns ``j``. A free cell may instead carry
+one of PointMaze's markers: ``"g"`` (a goal may be drawn here), ``"r"`` (a start may be drawn
+here) or ``"c"`` (both). As in PointMaze, goals are drawn among the ``"g"``/``"c"`` cells when
+there are any and among all free cells otherwise, and starts likewise among ``"r"``/``"c"``; a
+map with exactly one goal cell has it as its fixed Maze2D goal.
 
 Coordinates follow PointMaze (``maze_size_scaling = 1``): the centre of cell ``(i, j)`` in a
 grid of ``H`` rows and ``W`` columns is
@@ -66,6 +70,9 @@ ENV_IDS = {"umaze": "chdlite/PymunkMaze-UMaze-v0", "medium": "chdlite/PymunkMaze
 
 MAZE_NAMES = tuple(MAPS)
 
+MARKERS = ("g", "r", "c")
+"""PointMaze's free-cell markers: goal, reset (start), combined."""
+
 
 class MazeLayout:
     """A maze grid with the conversions and searches the envs, the expert and the plots need.
@@ -73,19 +80,31 @@ class MazeLayout:
     Attributes:
         grid:       [H, W] int8 array (read-only), 1 = wall, 0 = free.
         name:       "umaze" / "medium" / "large" for the D4RL maps, "custom" otherwise.
-        goal_cell:  D4RL's fixed goal cell for the named maps, ``None`` for custom grids.
-        free_cells: list of the free (i, j) cells in row-major order.
+        goal_cell:  the fixed Maze2D goal: D4RL's for the named maps, the one ``"g"``/``"c"`` cell
+                    of a marked grid, else ``None`` (give it with ``goal_cell=``).
+        free_cells: list of the free (i, j) cells in row-major order (marked ones included).
+        goal_cells: where a goal may be drawn (the ``"g"``/``"c"`` cells, or all free cells).
+        reset_cells: where a start may be drawn (the ``"r"``/``"c"`` cells, or all free cells).
     """
 
     def __init__(self, grid, name: str = "custom", goal_cell: Optional[Sequence[int]] = None):
-        self.grid = _validate_grid(grid)
+        self.grid, markers = _validate_grid(grid)
         self.grid.setflags(write=False)
         self.name = str(name)
         self.height, self.width = self.grid.shape
         self.free_cells = [tuple(int(v) for v in c) for c in np.argwhere(self.grid == 0)]
         self._free_set = frozenset(self.free_cells)
         self._dist_cache: dict = {}
-        self.goal_cell = None if goal_cell is None else self.check_cell(goal_cell, "goal_cell")
+        marked = lambda kinds: [c for c in self.free_cells if c in markers and markers[c] in kinds]
+        self.goal_cells = marked("gc") or list(self.free_cells)
+        self.reset_cells = marked("rc") or list(self.free_cells)
+        if goal_cell is not None:
+            self.goal_cell = self.check_cell(goal_cell, "goal_cell")
+            if marked("gc") and self.goal_cell not in self.goal_cells:
+                raise ValueError(f"goal_cell {self.goal_cell} is not one of the grid's goal cells "
+                                 f"('g'/'c') {self.goal_cells}")
+        else:
+            self.goal_cell = self.goal_cells[0] if len(marked("gc")) == 1 else None
         unreachable = [c for c in self.free_cells if self.distances_from(self.free_cells[0])[c] < 0]
         if unreachable:
             raise ValueError(
@@ -213,7 +232,8 @@ def get_layout(name_or_grid: Union[str, Sequence[Sequence[int]], np.ndarray, Maz
     return MazeLayout(name_or_grid)
 
 
-def _validate_grid(grid) -> np.ndarray:
+def _validate_grid(grid) -> Tuple[np.ndarray, dict]:
+    """(the [H, W] 0/1 int8 grid, {cell: marker}) of a grid, or a ValueError naming what is wrong."""
     if isinstance(grid, np.ndarray):
         rows = grid.tolist() if grid.ndim == 2 else None
         if rows is None:
@@ -228,13 +248,16 @@ def _validate_grid(grid) -> np.ndarray:
     widths = {len(r) for r in rows}
     if len(widths) != 1:
         raise ValueError(f"maze grid is not rectangular: row lengths {[len(r) for r in rows]}")
+    markers = {}
     for i, r in enumerate(rows):
         for j, v in enumerate(r):
-            # bool is an int subclass; PointMaze's 'g'/'r'/'c' markers and floats are refused.
-            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v not in (0, 1):
-                raise ValueError(f"maze grid entries must be the integers 0 (free) or 1 (wall); entry "
-                                 f"({i}, {j}) is {v!r}" + (" (PointMaze's 'g'/'r'/'c' markers are not "
-                                 "supported: pass a 0/1 grid)" if isinstance(v, str) else ""))
+            if isinstance(v, str) and v in MARKERS:
+                markers[(i, j)] = v
+                rows[i][j] = 0
+            # bool is an int subclass; floats and other strings are refused
+            elif isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v not in (0, 1):
+                raise ValueError(f"maze grid entries must be the integers 0 (free) or 1 (wall), or one of "
+                                 f"PointMaze's free-cell markers {list(MARKERS)}; entry ({i}, {j}) is {v!r}")
     arr = np.array(rows, dtype=np.int8)
     if arr.shape[1] < 3:
         raise ValueError(f"maze grid needs at least 3 columns (walls around free cells), got {arr.shape[1]}")
@@ -246,7 +269,7 @@ def _validate_grid(grid) -> np.ndarray:
                          f"{' ...' if len(bad) > 5 else ''} are free")
     if int((arr == 0).sum()) < 2:
         raise ValueError(f"maze grid needs at least 2 free cells, got {int((arr == 0).sum())}")
-    return arr
+    return arr, markers
 
 
 def _as_cell(cell, what: str) -> Cell:

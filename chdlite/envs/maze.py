@@ -68,17 +68,19 @@ class PymunkMazeEnv(gym.Env):
     gives the same dynamics).
 
     Args:
-        maze_map: "umaze" / "medium" / "large", a 0/1 grid, or a :class:`MazeLayout`.
-        task: "maze2d" (goal = the fixed D4RL goal cell) or "multi2d" (a random free goal cell
-            at every reset).
+        maze_map: "umaze" / "medium" / "large", a grid (0/1, with PointMaze's optional
+            "g"/"r"/"c" markers, :mod:`chdlite.envs.maps`), or a :class:`MazeLayout`.
+        task: "maze2d" (goal = the fixed goal cell) or "multi2d" (a goal drawn from the layout's
+            ``goal_cells`` at every reset).
         position_noise_range: start position noise, uniform in +-range on x and y (D4RL: 0.1).
         velocity_noise: standard deviation of the Gaussian start velocity (D4RL: 0.1).
         render_mode: ``None`` or "rgb_array" (a small numpy raster, 32 pixels per cell).
-        goal_cell: the fixed maze2d goal for a custom grid (the named maps use D4RL's).
+        goal_cell: the fixed maze2d goal for a custom grid without a single "g" cell (the named
+            maps use D4RL's).
 
     ``reset(seed=None, options=None)`` accepts the options ``reset_cell`` and ``goal_cell``
-    ((row, column) pairs or ``None``). The start cell is a uniformly random free cell unless
-    given (it may be the goal cell, as in D4RL); the goal is per task unless given; the goal
+    ((row, column) pairs or ``None``). The start cell is drawn uniformly from the layout's
+    ``reset_cells`` unless given (it may be the goal cell, as in D4RL); the goal is per task unless given; the goal
     is the exact cell centre (no noise, like D4RL's fixed target).
     """
 
@@ -279,11 +281,11 @@ class PymunkMazeEnv(gym.Env):
         elif self.task == "maze2d":
             self.goal_cell = self._fixed_goal
         else:
-            self.goal_cell = lay.free_cells[int(rng.integers(len(lay.free_cells)))]
+            self.goal_cell = lay.goal_cells[int(rng.integers(len(lay.goal_cells)))]
         if options.get("reset_cell") is not None:
             self.reset_cell = lay.check_cell(options["reset_cell"], "reset_cell")
         else:
-            self.reset_cell = lay.free_cells[int(rng.integers(len(lay.free_cells)))]
+            self.reset_cell = lay.reset_cells[int(rng.integers(len(lay.reset_cells)))]
         self.goal = lay.cell_to_xy(self.goal_cell)
         self._gx, self._gy = float(self.goal[0]), float(self.goal[1])
         start = lay.cell_to_xy(self.reset_cell)

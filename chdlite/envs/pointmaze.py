@@ -24,7 +24,7 @@ from typing import Optional
 import gymnasium as gym
 import numpy as np
 
-from chdlite.envs.maps import EPISODE_STEPS, get_layout
+from chdlite.envs.maps import EPISODE_STEPS, MazeLayout, get_layout
 from chdlite.envs.maze import _OPTION_KEYS, GOAL_THRESHOLD, TASKS, nonnegative_float
 
 POINTMAZE_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}
@@ -36,7 +36,10 @@ class PointMazeD4RL(gym.Env):
     """PointMaze scored as D4RL Maze2D (see the module docstring).
 
     Args:
-        maze_map: "umaze" / "medium" / "large" (PointMaze's own maps, the same grids as the twin's).
+        maze_map: "umaze" / "medium" / "large" (PointMaze's own maps, the same grids as the twin's),
+            or a grid in gymnasium-robotics' ``maze_map`` convention (0/1 and "g"/"r"/"c"), given to
+            PointMaze as it is and read by the twin's :class:`~chdlite.envs.maps.MazeLayout`.
+        goal_cell: the fixed maze2d goal of a grid without a single "g" cell.
         task: "maze2d" (D4RL's fixed goal cell) or "multi2d" (a random free goal cell per reset).
         position_noise_range: start position noise, U(±range) on x and y (D4RL: 0.1).
         velocity_noise: standard deviation of the start velocity (D4RL: 0.1).
@@ -44,23 +47,30 @@ class PointMazeD4RL(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, maze_map: str = "umaze", task: str = "maze2d", position_noise_range: float = 0.1,
-                 velocity_noise: float = 0.1):
-        if maze_map not in POINTMAZE_IDS:
-            raise ValueError(f"PointMaze has the maps {list(POINTMAZE_IDS)}, got {maze_map!r}")
+    def __init__(self, maze_map="umaze", task: str = "maze2d", position_noise_range: float = 0.1,
+                 velocity_noise: float = 0.1, goal_cell=None):
+        named = isinstance(maze_map, str)
+        if named and maze_map not in POINTMAZE_IDS:
+            raise ValueError(f"PointMaze has the maps {list(POINTMAZE_IDS)}, got {maze_map!r} (or pass a grid)")
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; valid tasks are {list(TASKS)}")
         import gymnasium_robotics  # noqa: F401  (registers PointMaze)
 
         gym.register_envs(gymnasium_robotics)
-        self.layout, self.task = get_layout(maze_map), task
+        self.layout = get_layout(maze_map) if named else MazeLayout(maze_map, goal_cell=goal_cell)
+        self.task = task
+        if task == "maze2d" and self.layout.goal_cell is None:
+            raise ValueError("task 'maze2d' on a grid without a single 'g' cell needs goal_cell=(row, column); "
+                             "or use task='multi2d'")
         self.position_noise_range = nonnegative_float(position_noise_range, "position_noise_range")
         self.velocity_noise = nonnegative_float(velocity_noise, "velocity_noise")
-        self._inner = gym.make(POINTMAZE_IDS[maze_map], continuing_task=True, reset_target=False).unwrapped
+        extra = {} if named else {"maze_map": [list(r) for r in maze_map]}
+        self._inner = gym.make(POINTMAZE_IDS[maze_map] if named else "PointMaze_UMaze-v3", continuing_task=True,
+                               reset_target=False, **extra).unwrapped
         self._inner.position_noise_range = self.position_noise_range
         self.observation_space = self._inner.observation_space
         self.action_space = self._inner.action_space
-        self.goal_cell = self.layout.goal_cell
+        self.goal_cell = self.layout.goal_cell if self.layout.goal_cell is not None else self.layout.goal_cells[0]
         self.goal = self.layout.cell_to_xy(self.goal_cell)
         self.reset_cell = None
         self._needs_reset = True
@@ -84,11 +94,11 @@ class PointMazeD4RL(gym.Env):
         elif self.task == "maze2d":
             self.goal_cell = lay.goal_cell
         else:
-            self.goal_cell = lay.free_cells[int(rng.integers(len(lay.free_cells)))]
+            self.goal_cell = lay.goal_cells[int(rng.integers(len(lay.goal_cells)))]
         if options.get("reset_cell") is not None:
             self.reset_cell = lay.check_cell(options["reset_cell"], "reset_cell")
         else:
-            self.reset_cell = lay.free_cells[int(rng.integers(len(lay.free_cells)))]
+            self.reset_cell = lay.reset_cells[int(rng.integers(len(lay.reset_cells)))]
         self.goal = lay.cell_to_xy(self.goal_cell)
         # the inner env draws the start noise from its own generator, seeded from ours
         inner_seed = int(rng.integers(2 ** 31))

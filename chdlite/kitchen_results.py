@@ -295,9 +295,10 @@ def merge(paths: Sequence[Path]) -> dict:
         values = {json.dumps(p.get(key)) for p in parts}
         if len(values) > 1:
             raise ValueError(f"cannot merge: the files differ in {key!r} ({sorted(values)})")
-    commits = sorted({p["commit"] for p in parts})
-    out = dict(first, command=[c for p in parts for c in [" ".join(p["command"])]], settings={},
-               dirty=any(p.get("dirty") for p in parts), commits=commits)
+    # a file made by an earlier merge lists its commits and commands already
+    commits = sorted({c for p in parts for c in p.get("commits", [p["commit"]])})
+    commands = [c for p in parts for c in (p["command"] if "commits" in p else [" ".join(p["command"])])]
+    out = dict(first, command=commands, settings={}, dirty=any(p.get("dirty") for p in parts), commits=commits)
     for p in parts:
         for name, entry in p["settings"].items():
             if len(commits) > 1:

@@ -93,6 +93,15 @@ def test_merge_joins_disjoint_settings_and_refuses_mismatches(tmp_path):
     hard = merged["settings"]["hard-single"]
     assert set(hard["planners"]) == {"bhd", "chd"} and merged["commits"] == ["abc", "def"]
     assert hard["planners"]["chd"]["commit"] == "def" and hard["paired"]["bhd - chd"]["mean"] == -1.5
+    # a merged file merges again: its commits, commands and row commits carry over
+    pm, pd = tmp_path / "merged.json", tmp_path / "d.json"
+    pm.write_text(json.dumps(merged))
+    pd.write_text(json.dumps(dict(base, commit="ghi", settings={"easy-multi": {"optimal_length": [3, 3],
+                                                                             "planners": {"bhd": row(0, 1)}}})))
+    again = R.merge([pm, pd])
+    assert again["commits"] == ["abc", "def", "ghi"] and len(again["command"]) == 3
+    assert again["settings"]["hard-single"]["planners"]["chd"]["commit"] == "def"
+    assert again["settings"]["easy-multi"]["planners"]["bhd"]["commit"] == "ghi"
     c["settings"]["hard-single"]["optimal_length"] = [5, 7]
     pb.write_text(json.dumps(c))
     with pytest.raises(ValueError, match="other test problems"):

@@ -103,3 +103,17 @@ def test_a_map_written_for_pointmaze_runs_in_both_worlds_unchanged():
         assert np.array_equal(obs["desired_goal"], env.layout.cell_to_xy((1, 4)))
         assert np.all(np.abs(obs["observation"][:2] - env.layout.cell_to_xy((1, 1))) <= 0.1 + 1e-9)
         env.close()
+
+
+def test_set_state_places_the_ball_and_refuses_walls():
+    env = gym.make(POINTMAZE).unwrapped
+    with pytest.raises(RuntimeError, match="reset"):
+        env.set_state(np.zeros(4))
+    env.reset(seed=0)
+    env.set_state([-1.0, -1.0, 0.5, 0.0])
+    assert np.allclose(env.state, [-1.0, -1.0, 0.5, 0.0])
+    with pytest.raises(ValueError, match="wall cell"):
+        env.set_state([0.0, 0.0, 0.0, 0.0])          # the U-maze's middle wall
+    with pytest.raises(ValueError, match="shape"):
+        env.set_state([0.0, 0.0])
+    env.close()

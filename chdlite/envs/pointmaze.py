@@ -133,6 +133,19 @@ class PointMazeD4RL(gym.Env):
         dist = math.hypot(x - float(self.goal[0]), y - float(self.goal[1]))
         return {"success": dist <= GOAL_THRESHOLD, "distance": dist}
 
+    def set_state(self, state) -> None:
+        """Teleport the ball to ``state`` [4] = (x, y, vx, vy) in a free cell (after a reset, which
+        builds the episode), e.g. to track one plan from the same start in both worlds."""
+        if self._needs_reset:
+            raise RuntimeError("call reset() before set_state()")
+        s = np.asarray(state, dtype=np.float64)
+        if s.shape != (4,) or not np.all(np.isfinite(s)):
+            raise ValueError(f"state must be a finite array of shape [4] (x, y, vx, vy), got {state!r}")
+        cell = self.layout.xy_to_cell(s[:2])
+        if not self.layout.is_free(cell):
+            raise ValueError(f"state position {s[:2].tolist()} is inside wall cell {cell}")
+        self._inner.point_env.set_state(s[:2].copy(), s[2:].copy())
+
     @property
     def state(self) -> np.ndarray:
         """Current (x, y, vx, vy), shape [4] float64 (a copy)."""

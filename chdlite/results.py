@@ -466,6 +466,34 @@ def resumable(path, want: dict) -> Optional[dict]:
     return prior
 
 
+def join(paths: Sequence) -> dict:
+    """One results file from several runs of the same experiment (every :data:`RESUME_FIELDS`
+    equal) over disjoint (maze, task) jobs, e.g. jobs run side by side; each run keeps the commit
+    that made it, and the file lists them all (``commits``) and every command (``commands``)."""
+    parts = [load(p) for p in paths]
+    if not parts:
+        raise ValueError("join needs at least one results file")
+    recorded = [{"world": "pymunk", **p} for p in parts]
+    for k in RESUME_FIELDS:
+        values = {json.dumps(jsonable(r.get(k))) for r in recorded}
+        if len(values) > 1:
+            raise ResultsError(f"cannot join: the files differ in {k!r} ({sorted(values)})")
+    seen = {}
+    for k, (path, p) in enumerate(zip(paths, parts)):
+        for job in {(r["maze"], r["task"]) for r in p["runs"]}:
+            if job in seen:
+                raise ResultsError(f"cannot join: job {job} is in both {paths[seen[job]]} and {path}")
+            seen[job] = k
+    out = dict(recorded[0], runs=[], paired=[], jobs=[], commits=sorted({p.get("commit") for p in parts} - {None}),
+               commands=[p.get("command") for p in parts], complete=all(p.get("complete") for p in parts),
+               dirty=any(p.get("dirty") for p in parts))
+    for p in parts:
+        out["runs"] += [dict(r, commit=r.get("commit") or p.get("commit")) for r in p["runs"]]
+        out["paired"] += p["paired"]
+        out["jobs"] += p["jobs"]
+    return out
+
+
 def check_isolation(summaries: Sequence[dict], budget: str, seed: int, episodes: int) -> None:
     """An isolation summary belongs in a results file of the same budget whose test episodes
     its validation episodes (where its settings were chosen) do not touch."""
@@ -701,6 +729,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--resume", action="store_true",
                    help="keep the (maze, task) jobs --out already holds from the same command (configs unchanged)")
+    p.add_argument("--join", nargs="+", default=None, metavar="JSON",
+                   help="join results files of one experiment over disjoint jobs into --out, and stop")
     p.add_argument("--isolation", nargs="+", default=[], metavar="JSON",
                    help="isolation results (python -m chdlite.isolation) to summarise into the file")
     return p
@@ -743,6 +773,11 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
+    if args.join:
+        write_json_atomic(args.out, jsonable(join(args.join)))
+        print(table(load(args.out)))
+        print(f"\nwrote {args.out}")
+        return 0
     if args.threads is not None:
         import torch
 

@@ -372,3 +372,21 @@ def test_isolation_summary_drops_the_per_episode_lists(tmp_path):
     assert s["mazes"][0]["repair"]["hl_x0"] == {"cases": 1, "repaired": 0, "repair_rate": 0.0}
     with pytest.raises(ValueError, match="not complete"):
         isolation.summary(dict(res, complete=False))
+
+
+def test_join_makes_one_file_from_runs_over_disjoint_jobs(tmp_path):
+    kw = dict(episodes=2, seed=0, methods=("diffuser", "bhd"), reference=False, progress=False)
+    a, b, c = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "c.json"
+    meta = lambda commit: {"commit": commit, "command": ["test"], "budget": "default"}
+    R.run([("umaze", "maze2d")], fake_planners(), out=a, meta=meta("abc"), **kw)
+    R.run([("umaze", "multi2d")], fake_planners(), out=b, meta=meta("def"), **kw)
+    joined = R.join([a, b])
+    assert sorted({(r["maze"], r["task"]) for r in joined["runs"]}) == [("umaze", "maze2d"), ("umaze", "multi2d")]
+    assert joined["jobs"] == [["umaze", "maze2d"], ["umaze", "multi2d"]] and joined["commits"] == ["abc", "def"]
+    assert {r["commit"] for r in joined["runs"] if r["task"] == "multi2d"} == {"def"}
+    assert len(joined["paired"]) == 2 * len(R.run([("umaze", "maze2d")], fake_planners(), **kw)["paired"])
+    with pytest.raises(R.ResultsError, match="is in both"):
+        R.join([a, a])
+    R.run([("umaze", "multi2d")], fake_planners(), out=c, meta=meta("ghi"), **dict(kw, seed=1))
+    with pytest.raises(R.ResultsError, match="differ in 'seed'"):
+        R.join([a, c])

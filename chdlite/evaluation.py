@@ -230,8 +230,8 @@ def episode_setups(layout: MazeLayout, task: str, episodes: int, seed: int,
     return out
 
 
-def _make(env_id: str, task):
-    kwargs = {} if task is None else {"task": task}
+def _make(env_id: str, task, env_kwargs: Optional[dict] = None):
+    kwargs = dict(env_kwargs or {}, **({} if task is None else {"task": task}))
     env = gym.make(env_id, **kwargs)
     _unwrap(env)
     return env
@@ -399,18 +399,22 @@ def _far_masks(layout: MazeLayout, starts, goals):
 
 def evaluate(planner, env_id: str, episodes: int = 50, seed: int = 0, task: Optional[str] = None,
              exclude_goal_cell: bool = True, start_cells: Optional[Sequence] = None,
-             reference: bool = True, progress: bool = True) -> Scores:
+             reference: bool = True, progress: bool = True, env_kwargs: Optional[dict] = None) -> Scores:
     """Evaluate a planner (anything with ``plan(obs, goal_xy, seed) -> Plan``) on ``env_id``.
 
     Episode k uses seed ``seed + k`` for its start / goal draw (:func:`episode_setups`), the
     env reset and the planner. ``task`` overrides the registered task ("maze2d" / "multi2d");
     ``start_cells`` restricts the starts; ``reference=False`` skips the self-measured
-    normalisation (:func:`reference_returns`, cached on disk)."""
+    normalisation (:func:`reference_returns`, cached on disk); ``env_kwargs`` go to
+    ``gymnasium.make`` (e.g. ``chdlite.envs.pointmaze.POINTMAZE_RULES``; not with ``reference``,
+    whose cache knows only the id)."""
+    if env_kwargs and reference:
+        raise ValueError("env_kwargs change the env that reference_returns caches by id; pass reference=False")
     _check_args(episodes, seed)
     if not callable(getattr(planner, "plan", None)):
         raise ValueError(f"planner must have a plan(obs, goal_xy, seed) method (the Planner protocol), "
                          f"got {type(planner).__name__}")
-    env = _make(env_id, task)
+    env = _make(env_id, task, env_kwargs)
     u = _unwrap(env)
     setups = _setups_for(env, episodes, seed, exclude_goal_cell, start_cells)
     results = []

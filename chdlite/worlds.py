@@ -59,3 +59,65 @@ def world_gap(twin: dict, real: dict) -> list:
                            "pointmaze - pymunk": paired_difference(vb, va)}
         out.append(row)
     return out
+
+
+def rules_gap(planner, maze: str, episodes: int = 150, seed: int = 0, task: str = "maze2d",
+              progress: bool = False) -> dict:
+    """What PointMaze's own task rules (``chdlite.envs.pointmaze.POINTMAZE_RULES``: a noisy goal,
+    a 0.45 radius, other start noise) change against D4RL's, for one planner in MuJoCo on the same
+    start and goal cells: each rule set's success and D4RL score, and the paired difference
+    own - D4RL (mean, se, n)."""
+    from chdlite.envs.pointmaze import POINTMAZE_RULES
+    from chdlite.evaluation import evaluate
+    from chdlite.results import paired_difference
+
+    kw = dict(episodes=episodes, seed=seed, task=task, reference=False, progress=progress)
+    scores = {"d4rl": evaluate(planner, env_id(maze, "pointmaze"), **kw),
+              "pointmaze": evaluate(planner, env_id(maze, "pointmaze"), env_kwargs=POINTMAZE_RULES, **kw)}
+    if not np.array_equal(scores["d4rl"].start_cells, scores["pointmaze"].start_cells):
+        raise RuntimeError("the two rule sets drew different start cells; the comparison would not be paired")
+    out = {"maze": maze, "task": task, "episodes": episodes, "seed": seed, "rules": dict(POINTMAZE_RULES)}
+    for metric, get in (("success", lambda s: s.success.astype(float)), ("d4rl_score", lambda s: s.normalized("d4rl"))):
+        a, b = get(scores["pointmaze"]), get(scores["d4rl"])
+        out[metric] = {"d4rl_rules": float(b.mean()), "pointmaze_rules": float(a.mean()),
+                       "pointmaze - d4rl": paired_difference(a, b)}
+    return out
+
+
+def main(argv=None) -> int:
+    """``python -m chdlite.worlds --rules``: :func:`rules_gap` for the registered planners, as JSON."""
+    import argparse
+    import sys
+    from pathlib import Path
+
+    from chdlite.configs import resolve_budget
+    from chdlite.results import git_state, machine_info, trained_planners, write_json_atomic
+
+    ap = argparse.ArgumentParser(prog="python -m chdlite.worlds", description=main.__doc__)
+    ap.add_argument("--rules", action="store_true", required=True, help="compare PointMaze's rules with D4RL's")
+    ap.add_argument("--mazes", nargs="+", default=["medium"], choices=list(PYMUNK_IDS))
+    ap.add_argument("--methods", nargs="+", default=["diffuser", "bhd", "chd"])
+    ap.add_argument("--episodes", type=int, default=150)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--budget", default=None)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    budget = resolve_budget(args.budget)
+    commit, dirty = git_state()
+    res = {"command": ["python", "-m", "chdlite.worlds", *(sys.argv[1:] if argv is None else argv)],
+           "budget": budget, "commit": commit, "dirty": dirty, "machine": machine_info(), "rows": []}
+    load = trained_planners(budget, progress=False)
+    for maze in args.mazes:
+        for method in args.methods:
+            row = dict(rules_gap(load(method, maze), maze, args.episodes, args.seed), method=method)
+            res["rows"].append(row)
+            write_json_atomic(args.out, res)
+            d = row["d4rl_score"]["pointmaze - d4rl"]
+            print(f"{maze} {method}: D4RL score under D4RL's rules {row['d4rl_score']['d4rl_rules']:.1f}, under "
+                  f"PointMaze's {row['d4rl_score']['pointmaze_rules']:.1f} (paired {d['mean']:+.1f} ± {d['se']:.1f})",
+                  flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -117,3 +117,22 @@ def test_set_state_places_the_ball_and_refuses_walls():
     with pytest.raises(ValueError, match="shape"):
         env.set_state([0.0, 0.0])
     env.close()
+
+
+def test_pointmazes_own_rules_move_the_goal_and_shrink_the_radius():
+    from chdlite.envs.pointmaze import POINTMAZE_RULES, PointMazeD4RL
+    from chdlite.worlds import rules_gap
+
+    env = PointMazeD4RL("umaze", **POINTMAZE_RULES)
+    lay = env.layout
+    obs, _ = env.reset(seed=2)
+    offset = obs["desired_goal"] - lay.cell_to_xy(lay.goal_cell)
+    assert np.all(np.abs(offset) <= 0.25) and np.any(offset != 0)
+    assert env.success_radius == 0.45
+    with pytest.raises(ValueError, match="goal_noise"):
+        PointMazeD4RL("umaze", goal_noise=0.6)
+    with pytest.raises(ValueError, match="reference=False"):
+        evaluate(ExpertPlanner(lay), POINTMAZE, episodes=1, env_kwargs=POINTMAZE_RULES)
+    gap = rules_gap(ExpertPlanner(lay), "umaze", episodes=2, seed=0)
+    d = gap["success"]["pointmaze - d4rl"]
+    assert d["n"] == 2 and gap["success"]["d4rl_rules"] == 1.0

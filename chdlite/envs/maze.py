@@ -43,7 +43,7 @@ _SKIN = 0.002  # most a substep may move the ball towards a wall (its possible o
 _SET_STATE_TOLERANCE = 0.005
 _MAX_SUBSTEPS = 32  # 5 * sqrt(2) * 0.01 / 0.002 = 18 would do; a margin for large forces
 _WALLS, _BALL = 0b01, 0b10  # pymunk collision categories
-_OPTION_KEYS = ("reset_cell", "goal_cell")
+RESET_OPTIONS = ("reset_cell", "goal_cell")  # the reset options every maze env of the book accepts
 
 
 class PymunkMazeEnv(gym.Env):
@@ -271,9 +271,9 @@ class PymunkMazeEnv(gym.Env):
         options = {} if options is None else options
         if not isinstance(options, dict):
             raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        unknown = sorted(set(options) - set(_OPTION_KEYS), key=str)
+        unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
         if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(_OPTION_KEYS)}")
+            raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(RESET_OPTIONS)}")
         rng = self.np_random
         lay = self.layout
         if options.get("goal_cell") is not None:

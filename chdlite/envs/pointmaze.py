@@ -25,11 +25,15 @@ import gymnasium as gym
 import numpy as np
 
 from chdlite.envs.maps import EPISODE_STEPS, MazeLayout, get_layout
-from chdlite.envs.maze import _OPTION_KEYS, GOAL_THRESHOLD, TASKS, nonnegative_float
+from chdlite.envs.maze import RESET_OPTIONS, GOAL_THRESHOLD, TASKS, nonnegative_float
 
 POINTMAZE_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}
 ENV_IDS = {"umaze": "chdlite/PointMaze-UMaze-v0", "medium": "chdlite/PointMaze-Medium-v0",
            "large": "chdlite/PointMaze-Large-v0"}
+
+
+POINTMAZE_RULES = {"goal_noise": 0.25, "success_radius": 0.45, "position_noise_range": 0.25, "velocity_noise": 0.0}
+"""gymnasium-robotics PointMaze's own task rules, to measure what the scoring rules alone change."""
 
 
 class PointMazeD4RL(gym.Env):
@@ -40,6 +44,10 @@ class PointMazeD4RL(gym.Env):
             or a grid in gymnasium-robotics' ``maze_map`` convention (0/1 and "g"/"r"/"c"), given to
             PointMaze as it is and read by the twin's :class:`~chdlite.envs.maps.MazeLayout`.
         goal_cell: the fixed maze2d goal of a grid without a single "g" cell.
+        goal_noise, success_radius: D4RL's 0 and 0.5 by default. PointMaze's own rules are
+            ``goal_noise=0.25, success_radius=0.45, position_noise_range=0.25, velocity_noise=0``
+            (:data:`POINTMAZE_RULES`): the goal is then the cell centre plus U(±goal_noise) on x
+            and y, drawn per reset, and it is what the observation and the planner are given.
         task: "maze2d" (D4RL's fixed goal cell) or "multi2d" (a random free goal cell per reset).
         position_noise_range: start position noise, U(±range) on x and y (D4RL: 0.1).
         velocity_noise: standard deviation of the start velocity (D4RL: 0.1).
@@ -48,7 +56,8 @@ class PointMazeD4RL(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, maze_map="umaze", task: str = "maze2d", position_noise_range: float = 0.1,
-                 velocity_noise: float = 0.1, goal_cell=None):
+                 velocity_noise: float = 0.1, goal_cell=None, goal_noise: float = 0.0,
+                 success_radius: float = GOAL_THRESHOLD):
         named = isinstance(maze_map, str)
         if named and maze_map not in POINTMAZE_IDS:
             raise ValueError(f"PointMaze has the maps {list(POINTMAZE_IDS)}, got {maze_map!r} (or pass a grid)")
@@ -64,6 +73,12 @@ class PointMazeD4RL(gym.Env):
                              "or use task='multi2d'")
         self.position_noise_range = nonnegative_float(position_noise_range, "position_noise_range")
         self.velocity_noise = nonnegative_float(velocity_noise, "velocity_noise")
+        self.goal_noise = nonnegative_float(goal_noise, "goal_noise")
+        if self.goal_noise >= 0.5:
+            raise ValueError(f"goal_noise must be below 0.5 (half a cell), got {goal_noise}")
+        self.success_radius = nonnegative_float(success_radius, "success_radius")
+        if self.success_radius == 0:
+            raise ValueError("success_radius must be positive")
         extra = {} if named else {"maze_map": [list(r) for r in maze_map]}
         self._inner = gym.make(POINTMAZE_IDS[maze_map] if named else "PointMaze_UMaze-v3", continuing_task=True,
                                reset_target=False, **extra).unwrapped
@@ -85,9 +100,9 @@ class PointMazeD4RL(gym.Env):
         options = {} if options is None else options
         if not isinstance(options, dict):
             raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        unknown = sorted(set(options) - set(_OPTION_KEYS), key=str)
+        unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
         if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(_OPTION_KEYS)}")
+            raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(RESET_OPTIONS)}")
         lay, rng = self.layout, self.np_random
         if options.get("goal_cell") is not None:
             self.goal_cell = lay.check_cell(options["goal_cell"], "goal_cell")
@@ -100,6 +115,8 @@ class PointMazeD4RL(gym.Env):
         else:
             self.reset_cell = lay.reset_cells[int(rng.integers(len(lay.reset_cells)))]
         self.goal = lay.cell_to_xy(self.goal_cell)
+        if self.goal_noise > 0:
+            self.goal = self.goal + rng.uniform(-self.goal_noise, self.goal_noise, size=2)
         # the inner env draws the start noise from its own generator, seeded from ours
         inner_seed = int(rng.integers(2 ** 31))
         self._inner.reset(seed=inner_seed, options={"reset_cell": np.array(self.reset_cell),
@@ -131,7 +148,7 @@ class PointMazeD4RL(gym.Env):
     def _info(self, obs) -> dict:
         x, y = obs["achieved_goal"]
         dist = math.hypot(x - float(self.goal[0]), y - float(self.goal[1]))
-        return {"success": dist <= GOAL_THRESHOLD, "distance": dist}
+        return {"success": dist <= self.success_radius, "distance": dist}
 
     def set_state(self, state) -> None:
         """Teleport the ball to ``state`` [4] = (x, y, vx, vy) in a free cell (after a reset, which

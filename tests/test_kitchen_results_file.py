@@ -19,10 +19,12 @@ DIFFUSION = json.loads((RESULTS / "kitchen-diffusion-default.json").read_text())
 
 def test_the_two_files_scored_the_same_test_problems():
     assert DIFFUSION["episodes"] == TRANSFORMER["episodes"] and DIFFUSION["test_seed"] == TRANSFORMER["test_seed"]
-    assert DIFFUSION["settings"], "the diffusion file holds no setting"
+    assert set(DIFFUSION["settings"]) == set(R.setting_names()), "the diffusion file lacks a setting"
     for name in DIFFUSION["settings"]:
         rows = R.joined_rows(TRANSFORMER, DIFFUSION, setting=name)      # raises on other problems
-        assert set(rows) == {"transformer", "diffuser", "bhd", "chd", "chd-hlx0"}
+        # the five of the table everywhere, and only the named variants beside them
+        assert set(rows) >= {"transformer", "diffuser", "bhd", "chd", "chd-hlx0"}
+        assert set(rows) <= {"transformer", *R.PLANNERS}
         assert all(len(r["completed"]) == DIFFUSION["episodes"] for r in rows.values())
 
 
@@ -37,7 +39,7 @@ def test_rows_agree_with_their_episodes_and_the_guidance_with_its_validation():
                 assert set(val) == set(DIFFUSION["guidance_grid"])
                 best = max(val, key=lambda sc: (val[sc], -sc))
                 assert row["guidance"]["lambda_g"] == best
-                if p != "bhd":
+                if not p.startswith("bhd"):
                     assert row["guidance"]["lambda_x"] == best
 
 

@@ -268,24 +268,9 @@ class PymunkMazeEnv(gym.Env):
     # ---------------------------------------------------------------- gym API
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
-        options = {} if options is None else options
-        if not isinstance(options, dict):
-            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(RESET_OPTIONS)}")
         rng = self.np_random
         lay = self.layout
-        if options.get("goal_cell") is not None:
-            self.goal_cell = lay.check_cell(options["goal_cell"], "goal_cell")
-        elif self.task == "maze2d":
-            self.goal_cell = self._fixed_goal
-        else:
-            self.goal_cell = lay.goal_cells[int(rng.integers(len(lay.goal_cells)))]
-        if options.get("reset_cell") is not None:
-            self.reset_cell = lay.check_cell(options["reset_cell"], "reset_cell")
-        else:
-            self.reset_cell = lay.reset_cells[int(rng.integers(len(lay.reset_cells)))]
+        self.goal_cell, self.reset_cell = draw_reset_cells(lay, self.task, self._fixed_goal, options, rng)
         self.goal = lay.cell_to_xy(self.goal_cell)
         self._gx, self._gy = float(self.goal[0]), float(self.goal[1])
         start = lay.cell_to_xy(self.reset_cell)
@@ -349,6 +334,29 @@ class PymunkMazeEnv(gym.Env):
 
     def close(self):
         pass
+
+
+def draw_reset_cells(layout: MazeLayout, task: str, fixed_goal, options: Optional[dict], rng):
+    """(goal_cell, reset_cell) of one reset, shared by the book's maze envs: the ``options``' cells
+    where given (checked), else the fixed goal (maze2d) or one drawn from ``layout.goal_cells``
+    (multi2d), and a start drawn from ``layout.reset_cells``. Unknown options are refused."""
+    options = {} if options is None else options
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+    unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(RESET_OPTIONS)}")
+    if options.get("goal_cell") is not None:
+        goal = layout.check_cell(options["goal_cell"], "goal_cell")
+    elif task == "maze2d":
+        goal = fixed_goal
+    else:
+        goal = layout.goal_cells[int(rng.integers(len(layout.goal_cells)))]
+    if options.get("reset_cell") is not None:
+        start = layout.check_cell(options["reset_cell"], "reset_cell")
+    else:
+        start = layout.reset_cells[int(rng.integers(len(layout.reset_cells)))]
+    return goal, start
 
 
 def _check_action(action):

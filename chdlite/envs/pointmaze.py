@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 from chdlite.envs.maps import EPISODE_STEPS, MazeLayout, get_layout
-from chdlite.envs.maze import RESET_OPTIONS, GOAL_THRESHOLD, TASKS, nonnegative_float
+from chdlite.envs.maze import GOAL_THRESHOLD, TASKS, draw_reset_cells, nonnegative_float
 
 POINTMAZE_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}
 ENV_IDS = {"umaze": "chdlite/PointMaze-UMaze-v0", "medium": "chdlite/PointMaze-Medium-v0",
@@ -97,23 +97,8 @@ class PointMazeD4RL(gym.Env):
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         super().reset(seed=seed)
-        options = {} if options is None else options
-        if not isinstance(options, dict):
-            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; valid keys are {list(RESET_OPTIONS)}")
         lay, rng = self.layout, self.np_random
-        if options.get("goal_cell") is not None:
-            self.goal_cell = lay.check_cell(options["goal_cell"], "goal_cell")
-        elif self.task == "maze2d":
-            self.goal_cell = lay.goal_cell
-        else:
-            self.goal_cell = lay.goal_cells[int(rng.integers(len(lay.goal_cells)))]
-        if options.get("reset_cell") is not None:
-            self.reset_cell = lay.check_cell(options["reset_cell"], "reset_cell")
-        else:
-            self.reset_cell = lay.reset_cells[int(rng.integers(len(lay.reset_cells)))]
+        self.goal_cell, self.reset_cell = draw_reset_cells(lay, self.task, lay.goal_cell, options, rng)
         self.goal = lay.cell_to_xy(self.goal_cell)
         if self.goal_noise > 0:
             self.goal = self.goal + rng.uniform(-self.goal_noise, self.goal_noise, size=2)

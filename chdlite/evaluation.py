@@ -27,6 +27,14 @@ from chdlite.planners.base import Plan
 D4RL_REF = {"umaze": (23.85, 161.86), "medium": (13.13, 277.39), "large": (6.7, 273.99)}
 """D4RL's (random, expert) returns for Maze2D; normalised score = 100 (R - min) / (max - min)."""
 
+def d4rl_normalized(returns, maze: str) -> np.ndarray:
+    """D4RL-normalised scores [N] of per-episode returns on a named maze: 100 (R - min) / (max - min)."""
+    if maze not in D4RL_REF:
+        raise ValueError(f"D4RL has reference returns for {list(D4RL_REF)}, not {maze!r}")
+    lo, hi = D4RL_REF[maze]
+    return 100.0 * (np.asarray(returns, dtype=np.float64) - lo) / (hi - lo)
+
+
 REFERENCE_VERSION = 1  # bump when the reference policies change, to invalidate cached numbers
 
 Policy = Callable[[np.ndarray, int], np.ndarray]
@@ -326,19 +334,16 @@ class Scores:
         """Per-episode normalised scores [N] (x100): ``"d4rl"`` with D4RL's constants (None for
         custom mazes) or ``"self"`` with the mean random / expert returns measured here."""
         if which == "d4rl":
-            if self.maze not in D4RL_REF:
-                return None
-            lo, hi = D4RL_REF[self.maze]
-        elif which == "self":
+            return d4rl_normalized(self.returns, self.maze) if self.maze in D4RL_REF else None
+        if which == "self":
             if self.ref_random is None:
                 return None
             lo, hi = float(self.ref_random.mean()), float(self.ref_expert.mean())
             if hi <= lo:
                 raise ValueError(f"self-measured expert return {hi} is not above the random {lo}; "
                                  f"cannot normalise")
-        else:
-            raise ValueError(f"which must be 'd4rl' or 'self', got {which!r}")
-        return 100.0 * (self.returns - lo) / (hi - lo)
+            return 100.0 * (self.returns - lo) / (hi - lo)
+        raise ValueError(f"which must be 'd4rl' or 'self', got {which!r}")
 
     def summary(self) -> dict:
         """Means, standard deviations and standard errors (se = std / sqrt(N))."""

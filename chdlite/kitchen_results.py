@@ -139,7 +139,7 @@ def guidance_options(name: str, scale: float) -> dict:
     return {"lambda_g": scale} if name.split("-")[0] == "bhd" else {"lambda_g": scale, "lambda_x": scale}
 
 
-GUIDED = ("bhd", "chd", "chd-hlx0", "bhd-sc", "chd-sc")
+GUIDED = tuple(p for p in PLANNERS if p.split("-")[0] in ("bhd", "chd"))   # the planners with a guidance scale
 
 
 def choose_guidance(name: str, planner: DiffusionOnTokens, difficulty: str, task: str, episodes: int):

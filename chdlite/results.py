@@ -446,6 +446,12 @@ def _check_run_args(jobs, episodes, seed, methods, chd_options, ablations):
 RESUME_FIELDS = ("budget", "seed", "episodes", "methods", "ablations", "chd_options", "reference", "world")
 
 
+def _recorded(results: dict) -> dict:
+    """A results file's settings as :data:`RESUME_FIELDS` compares them (files from before
+    ``--world`` scored the twin)."""
+    return {"world": "pymunk", **results}
+
+
 def resumable(path, want: dict) -> Optional[dict]:
     """The results at ``path`` if its finished jobs may be kept by a run with the settings
     ``want`` (the fields of :data:`RESUME_FIELDS`), None if there is no file; raises
@@ -454,7 +460,7 @@ def resumable(path, want: dict) -> Optional[dict]:
     if not Path(path).exists():
         return None
     prior = load(path)
-    recorded = {"world": "pymunk", **prior}          # files from before --world scored the twin
+    recorded = _recorded(prior)
     diff = [k for k in RESUME_FIELDS if jsonable(recorded.get(k)) != jsonable(want.get(k))]
     if diff:
         raise ResultsError(f"cannot resume {path}: it was run with other {diff} "
@@ -473,7 +479,7 @@ def join(paths: Sequence) -> dict:
     parts = [load(p) for p in paths]
     if not parts:
         raise ValueError("join needs at least one results file")
-    recorded = [{"world": "pymunk", **p} for p in parts]
+    recorded = [_recorded(p) for p in parts]
     for k in RESUME_FIELDS:
         values = {json.dumps(jsonable(r.get(k))) for r in recorded}
         if len(values) > 1:

@@ -34,7 +34,7 @@ def world_gap(twin: dict, real: dict) -> list:
     first with ``--world pymunk``, the second with ``--world pointmaze``): success and D4RL score
     in each world and their paired difference real - twin (mean, se, n), after checking that the
     two runs scored the same episodes."""
-    from chdlite.evaluation import D4RL_REF
+    from chdlite.evaluation import d4rl_normalized
     from chdlite.results import paired_difference
 
     worlds = (twin.get("world", "pymunk"), real.get("world", "pymunk"))
@@ -50,8 +50,7 @@ def world_gap(twin: dict, real: dict) -> list:
             raise ValueError(f"{a['maze']}/{a['task']}/{a['method']}: the files scored different episodes "
                              "(seed or episodes differ); they cannot be paired")
         row = {"maze": a["maze"], "task": a["task"], "method": a["method"], "n": len(a["success"])}
-        lo, hi = D4RL_REF[a["maze"]]
-        score = lambda r: 100.0 * (np.asarray(r, dtype=np.float64) - lo) / (hi - lo)   # D4RL-normalised
+        score = lambda r: d4rl_normalized(r, a["maze"])
         for metric, va, vb in (("success", np.asarray(a["success"], dtype=np.float64),
                                 np.asarray(b["success"], dtype=np.float64)),
                                ("d4rl_score", score(a["returns"]), score(b["returns"]))):

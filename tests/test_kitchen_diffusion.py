@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import chdlite
+from conftest import TINY_KITCHEN as TINY
 from chdlite import configs
 from chdlite.bits import to_bits
 from chdlite.classifiers import noisy_classifier_inputs
@@ -19,9 +20,6 @@ from chdlite.hierarchical_data import hier_data, noisy_pair_ll_batch, subgoal_co
 from chdlite.kitchen_data import KitchenDataConfig, TokenPlan
 from chdlite.kitchen_eval import execute
 
-TINY = dict(train_steps=6, cls_train_steps=6, n_diffusion_steps=3, hl_dim=8, ll_dim=8, cls_dim=8,
-            cls_hidden=16, batch_size=4, ll_batch_size=4, cls_batch_size=8, lr_warmup=0, snapshot_every=0,
-            data=KitchenDataConfig("easy", "single", n_demos=12), parallel="serial")
 
 
 @pytest.fixture

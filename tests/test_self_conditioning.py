@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import chdlite
+from conftest import TINY_KITCHEN as TINY
 from chdlite import configs
 from chdlite.envs.kitchen import sample_problem
 from chdlite.kitchen_data import KitchenDataConfig, TokenPlan
@@ -15,9 +16,6 @@ from chdlite.nets import TemporalUnet
 from chdlite.self_conditioning import SelfConditionedChain, training_denoiser
 from chdlite.training import checkpoint_path, config_to_dict
 
-TINY = dict(train_steps=4, cls_train_steps=4, n_diffusion_steps=3, hl_dim=8, ll_dim=8, cls_dim=8,
-            cls_hidden=16, batch_size=4, ll_batch_size=4, cls_batch_size=8, lr_warmup=0, snapshot_every=0,
-            data=KitchenDataConfig("easy", "single", n_demos=12), parallel="serial")
 
 
 @pytest.fixture

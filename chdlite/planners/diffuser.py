@@ -11,6 +11,7 @@ is inpainted and the start and goal states reach the network only as its cond ve
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable, Optional
 
 import torch
@@ -19,7 +20,7 @@ from chdlite import data as data_lib
 from chdlite.configs import DiffuserConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import MAZE, for_config, layout_for, transitions
-from chdlite.guidance import Inpaint
+from chdlite.guidance import Inpaint, ValueGuide
 from chdlite.nets import TemporalUnet
 from chdlite.self_conditioning import SelfConditionedChain, training_denoiser
 from chdlite.training import cached, fit, seed_everything
@@ -105,8 +106,12 @@ class DiffuserPlanner:
         return endpoint_condition(s0, sg, self.horizon, self.layout), endpoint_vector(s0, sg)
 
     @torch.no_grad()
-    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False):
+    def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False, guide: Optional[ValueGuide] = None):
         """Sample one trajectory from ``obs`` ([x, y, vx, vy]) to ``goal_xy``.
+
+        ``guide``: classifier guidance of each reverse mean (a :class:`ValueGuide` without a
+        condition; the plan's start and goal inpainting is added to it here, so gradient steps
+        never move them). ``chdlite.flat_value.GuidedDiffuser`` builds it from a trained value.
 
         Returns a Plan with states [H, 4] and actions [H, 2] in environment coordinates; with
         ``return_frames`` the whole chain x_T..x_0 is in ``plan.info["frames"]`` ([T+1, H, 6]).
@@ -116,8 +121,12 @@ class DiffuserPlanner:
         cond, vec = self.endpoints(obs, goal_xy)
         shape = (1, self.horizon, self.layout.row_dim)
         net = SelfConditionedChain(self.net, self.diffusion.T) if self.cfg.self_condition else self.net
+        if guide is not None:
+            if guide.condition is not None:
+                raise ValueError("give plan() a ValueGuide without a condition: the plan adds its own endpoints")
+            guide = dataclasses.replace(guide, condition=cond)
         out = self.diffusion.sample(make_denoiser(net, self.cfg, vec), shape, generator=g, condition=cond,
-                                    return_frames=return_frames)
+                                    return_frames=return_frames, guide=guide)
         x0, frames = out if return_frames else (out, None)
         return self.domain.flat_plan(x0[0], None if frames is None else frames[:, 0])
 

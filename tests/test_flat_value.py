@@ -121,3 +121,20 @@ def test_seed_split_and_join_are_checked():
         dr.join([part, part])
     with pytest.raises(ValueError, match="differ"):
         dr.join([part, {**part, "seed": 1, "mazes": {"large": {}}}])
+
+
+def test_gallery_plans_from_the_papers_cells(tiny, monkeypatch):
+    """The gallery tracks each method's plan from each listed start cell and stores what it drew."""
+    from chdlite import gallery
+    cfg = chdlite.configs.get("diffuser-large", **TINY)
+    planner = diffuser_lib.train(cfg, progress=False)
+    monkeypatch.setattr(gallery, "PAPER_CASES", {"far apart": ((1, 4),), "near": ((7, 10),)})
+    res = gallery.run("large", "pymunk", methods=("diffuser",), planners={"diffuser": planner})
+    assert set(res["episodes"]) == {"diffuser 1,4", "diffuser 7,10"}
+    e = res["episodes"]["diffuser 1,4"]
+    start = chdlite.envs.maps.get_layout("large").cell_to_xy((1, 4))
+    assert np.abs(np.asarray(e["plan"][0]) - start).max() < 0.5 and len(e["plan"]) == cfg.horizon
+    assert e["success"] == (e["first_success"] > 0)
+    monkeypatch.setattr(gallery, "PAPER_CASES", {"bad": ((0, 0),)})
+    with pytest.raises(ValueError, match="wall|free"):
+        gallery.run("large", "pymunk", methods=("diffuser",), planners={"diffuser": planner})

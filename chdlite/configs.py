@@ -28,14 +28,25 @@ MODEL_FORMAT = 1
 
 
 
+DEMO_WORLDS = ("pymunk", "pointmaze")
+
+
 @dataclass(frozen=True)
 class DataConfig:
-    """Which demonstrations to generate (the D4RL recipe, ``chdlite.data``)."""
+    """Which demonstrations to generate (the D4RL recipe, ``chdlite.data``). ``world``: the
+    simulator the expert drives, the pymunk twin (the book's) or MuJoCo PointMaze (chapter 8's
+    transfer gap); left out of the cache keys while it is the twin, so the models trained before
+    the option existed keep their names."""
 
     maze: str = "umaze"
     n_steps: int = 200_000
     seed: int = 0
     action_noise: float = 0.5
+    world: str = field(default="pymunk", metadata={"omit_at_default": True})
+
+    def __post_init__(self):
+        if self.world not in DEMO_WORLDS:
+            raise ValueError(f"DataConfig.world must be one of {DEMO_WORLDS}, got {self.world!r}")
 
 
 @dataclass(frozen=True)

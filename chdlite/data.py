@@ -90,8 +90,9 @@ class Demonstrations:
 # ----------------------------------------------------------------- generation
 def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
                             action_noise: float = 0.5, max_segment_steps: Optional[int] = None,
-                            progress: bool = True) -> Demonstrations:
-    """Run the noisy expert for ``n_steps`` in one continuous pymunk episode.
+                            progress: bool = True, world: str = "pymunk") -> Demonstrations:
+    """Run the noisy expert for ``n_steps`` in one continuous episode of the pymunk twin, or
+    (``world="pointmaze"``, a named maze only) of MuJoCo PointMaze, the D4RL recipe on MuJoCo.
 
     The start is a random free cell (D4RL reset noise); every goal is a random free cell other
     than the agent's current one (so no goal is reached at its first step). A new goal comes
@@ -110,7 +111,16 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
     max_segment_steps = _positive_int(max_segment_steps, "max_segment_steps")
 
     rng = np.random.default_rng(seed)
-    env = PymunkMazeEnv(layout, task="multi2d")
+    if world == "pymunk":
+        env = PymunkMazeEnv(layout, task="multi2d")
+    elif world == "pointmaze":
+        from chdlite.envs.pointmaze import PointMazeD4RL   # MuJoCo is imported only when asked for
+
+        if layout.name not in ("umaze", "medium", "large"):
+            raise ValueError(f"PointMaze demonstrations need a named maze (umaze, medium, large), got {layout.name!r}")
+        env = PointMazeD4RL(layout.name, task="multi2d")
+    else:
+        raise ValueError(f"world must be 'pymunk' or 'pointmaze', got {world!r}")
     env.reset(seed=int(rng.integers(2**31)))
     expert = WaypointExpert(layout, rng)
     noise = rng.normal(0.0, action_noise, size=(n_steps, 2)) if action_noise > 0 else np.zeros((n_steps, 2))
@@ -165,6 +175,9 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
             "action_noise": action_noise, "n_steps": n_steps, "max_segment_steps": max_segment_steps,
             "arrival_distance": ARRIVAL_DISTANCE, "arrival_speed": ARRIVAL_SPEED,
             "arrivals": int(arrivals), "timeouts": int(timeouts), "format_version": FORMAT_VERSION}
+    if world != "pymunk":
+        meta["world"] = world       # the twin's files keep the meta they always had
+    env.close()
     return Demonstrations(obs, act, goals, new_goal, meta)
 
 
@@ -240,7 +253,8 @@ def load_demonstrations(path) -> Demonstrations:
 
 
 def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_noise: float = 0.5,
-                   max_segment_steps: Optional[int] = None, progress: bool = True) -> Demonstrations:
+                   max_segment_steps: Optional[int] = None, progress: bool = True,
+                   world: str = "pymunk") -> Demonstrations:
     """:func:`generate_demonstrations`, cached under ``<cache_dir>/data/<maze>-<hash>.npz``.
 
     The hash covers the arguments, the maze grid and ``FORMAT_VERSION``. A cached file that
@@ -253,14 +267,18 @@ def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_n
            "seed": _int(seed, "seed"), "action_noise": float(action_noise),
            "max_segment_steps": _positive_int(max_segment_steps, "max_segment_steps"),
            "arrival": [ARRIVAL_DISTANCE, ARRIVAL_SPEED], "format_version": FORMAT_VERSION}
+    if world != "pymunk":
+        key["world"] = world        # the twin's files keep their names
     path = cache_dir() / "data" / f"{layout.name}-{config_hash(key)}.npz"
     if path.exists():
         demos = load_demonstrations(path)
         got = {k: demos.meta.get(k) for k in ("maze", "n_steps", "seed", "action_noise", "max_segment_steps")}
-        if got != {k: key[k] for k in got}:
-            raise DatasetError(f"{path}: holds {got}, not the requested {({k: key[k] for k in got})}")
+        got["world"] = demos.meta.get("world", "pymunk")
+        want = {**{k: key[k] for k in got if k != "world"}, "world": world}
+        if got != want:
+            raise DatasetError(f"{path}: holds {got}, not the requested {want}")
         return demos
-    demos = generate_demonstrations(layout, n_steps, seed, action_noise, max_segment_steps, progress)
+    demos = generate_demonstrations(layout, n_steps, seed, action_noise, max_segment_steps, progress, world)
     save_demonstrations(path, demos)
     return demos
 

@@ -39,7 +39,7 @@ from chdlite import worlds
 from chdlite.evaluation import d4rl_normalized, evaluate
 from chdlite.mechanisms import VAL_SEED, check_seed_split, mean_se
 from chdlite.planners import diffuser as diffuser_lib
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
+from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
 
 # (label, fields of diffuser-<maze> replaced); the first row of each maze is the registered config.
 # H: the registered horizon, Diffuser's public maze2d horizon (128 / 256 / 384), and the plan
@@ -99,13 +99,6 @@ def validate(maze: str, *, val_episodes: int, val_seed: int = VAL_SEED, budget: 
     return {"validation": rows, "chosen": rows[best]}
 
 
-def _registered_runs(budget: str, world: str) -> dict:
-    path = REPO_ROOT / "results" / f"worlds-{budget}-{world}.json"
-    if not path.exists():
-        return {}
-    return {(r["maze"], r["task"], r["method"]): r for r in json.loads(path.read_text(encoding="utf-8"))["runs"]}
-
-
 def test(maze: str, chosen: dict, *, episodes: int, seed: int = 0, budget: str = "default",
          worlds_: Sequence[str] = ("pymunk", "pointmaze"), value: fv.FlatValueConfig = VALUE) -> list:
     """Step 3: the chosen planner on the test episodes of every task and world, paired with the
@@ -114,7 +107,7 @@ def test(maze: str, chosen: dict, *, episodes: int, seed: int = 0, budget: str =
     planner = planner.with_options(**chosen["guidance"])
     out = []
     for world in worlds_:
-        registered = _registered_runs(budget, world)
+        registered = worlds.committed_runs(budget, world, REPO_ROOT)
         for task in TASKS:
             t0 = time.perf_counter()
             s = _scores(planner, maze, world, task, episodes, seed)
@@ -123,16 +116,8 @@ def test(maze: str, chosen: dict, *, episodes: int, seed: int = 0, budget: str =
                    "returns": s.returns, "success": s.success, "start_cells": s.start_cells,
                    "goal_cells": s.goal_cells, "d4rl_mean": float(d.mean()), "d4rl_std": float(d.std(ddof=1)),
                    "d4rl_se": float(d.std(ddof=1) / np.sqrt(d.size)), "success_rate": float(s.success.mean()),
-                   "eval_seconds": time.perf_counter() - t0, "paired": {}}
-            for method in ("diffuser", "bhd", "chd"):
-                r = registered.get((maze, task, method))
-                if r is None or len(r["returns"]) != episodes:
-                    continue
-                if r["start_cells"] != s.start_cells.tolist() or r["goal_cells"] != s.goal_cells.tolist():
-                    raise ValueError(f"{maze}/{task}/{world}: the worlds file's {method} row scored other episodes")
-                run["paired"][method] = {
-                    "d4rl": paired_difference(d, d4rl_normalized(r["returns"], maze)),
-                    "success": paired_difference(s.success.astype(float), np.asarray(r["success"], dtype=float))}
+                   "eval_seconds": time.perf_counter() - t0,
+                   "paired": worlds.paired_with_runs(s, maze, task, registered)}
             out.append(run)
     return out
 

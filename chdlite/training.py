@@ -201,14 +201,14 @@ def config_to_dict(config) -> dict:
     JSON-able data; a field marked ``omit_at_default`` is left out while it holds its default."""
     def plain(v):
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
-            out = dataclasses.asdict(v)
-            # an option added after models were cached stays out of their key while it is off
-            for f in dataclasses.fields(v):
-                if f.metadata.get("omit_at_default") and getattr(v, f.name) == f.default:
-                    del out[f.name]
-            return out
+            # an option added after models were cached stays out of their key while it is off, at
+            # any depth (a DataConfig option inside a planner's config too)
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)
+                    if not (f.metadata.get("omit_at_default") and getattr(v, f.name) == f.default)}
         if isinstance(v, dict):
             return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
         return v
 
     return json.loads(json.dumps(plain(config), sort_keys=True))

@@ -60,6 +60,42 @@ def world_gap(twin: dict, real: dict) -> list:
     return out
 
 
+def committed_runs(budget: str, world: str, root=None) -> dict:
+    """The runs of ``results/worlds-<budget>-<world>.json`` (the registered planners, 150
+    episodes per maze and task) keyed by (maze, task, method); {} where the file is missing."""
+    import json
+    from pathlib import Path
+
+    from chdlite.results import REPO_ROOT
+
+    path = Path(root or REPO_ROOT) / "results" / f"worlds-{budget}-{world}.json"
+    if not path.exists():
+        return {}
+    return {(r["maze"], r["task"], r["method"]): r for r in json.loads(path.read_text(encoding="utf-8"))["runs"]}
+
+
+def paired_with_runs(scores, maze: str, task: str, runs: dict, methods=("diffuser", "bhd", "chd")) -> dict:
+    """{method: {"d4rl", "success"}}: the paired differences (``scores`` - the run) against each
+    run of :func:`committed_runs` that scored the same episodes; a run of another length is
+    skipped, one of the same length on other start or goal cells is refused."""
+    from chdlite.evaluation import d4rl_normalized
+    from chdlite.results import paired_difference
+
+    d = d4rl_normalized(scores.returns, maze)
+    out = {}
+    for method in methods:
+        r = runs.get((maze, task, method))
+        if r is None or len(r["returns"]) != len(d):
+            continue
+        if r["start_cells"] != np.asarray(scores.start_cells).tolist() or \
+                r["goal_cells"] != np.asarray(scores.goal_cells).tolist():
+            raise ValueError(f"{maze}/{task}: the committed {method} run scored other episodes; they cannot be paired")
+        out[method] = {"d4rl": paired_difference(d, d4rl_normalized(r["returns"], maze)),
+                       "success": paired_difference(scores.success.astype(float),
+                                                    np.asarray(r["success"], dtype=float))}
+    return out
+
+
 def rules_gap(planner, maze: str, episodes: int = 150, seed: int = 0, task: str = "maze2d",
               progress: bool = False) -> dict:
     """What PointMaze's own task rules (``chdlite.envs.pointmaze.POINTMAZE_RULES``: a noisy goal,

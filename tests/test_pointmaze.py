@@ -136,3 +136,34 @@ def test_pointmazes_own_rules_move_the_goal_and_shrink_the_radius():
     gap = rules_gap(ExpertPlanner(lay), "umaze", episodes=2, seed=0)
     d = gap["success"]["pointmaze - d4rl"]
     assert d["n"] == 2 and gap["success"]["d4rl_rules"] == 1.0
+
+
+def test_demonstrations_made_in_pointmaze(tmp_path, monkeypatch):
+    """DataConfig(world="pointmaze") drives the same expert in MuJoCo: its own cache file and keys,
+    the twin's keys unchanged, a named maze only."""
+    import dataclasses
+
+    import chdlite
+    from chdlite import data as data_lib
+    from chdlite.training import config_hash, config_to_dict
+
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    d = data_lib.demonstrations("umaze", n_steps=2000, seed=1, world="pointmaze", progress=False)
+    assert d.meta["world"] == "pointmaze" and d.meta["arrivals"] > 5
+    twin = data_lib.demonstrations("umaze", n_steps=2000, seed=1, progress=False)
+    assert "world" not in twin.meta and not np.array_equal(d.observations, twin.observations)
+    assert len(list((tmp_path / "data").glob("*.npz"))) == 2
+    np.testing.assert_array_equal(data_lib.demonstrations("umaze", n_steps=2000, seed=1, world="pointmaze").observations,
+                                  d.observations)
+    # the twin's default stays out of every key; PointMaze's data changes them
+    cfg = chdlite.configs.get("diffuser-umaze")
+    assert "world" not in config_to_dict(cfg)["data"]
+    pm = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, world="pointmaze"))
+    assert config_hash(config_to_dict(pm)) != config_hash(config_to_dict(cfg))
+    hier = chdlite.configs.get("bhd-umaze")
+    hpm = dataclasses.replace(hier, data=dataclasses.replace(hier.data, world="pointmaze"))
+    assert all(config_hash(config_to_dict(hier.key(c))) != config_hash(config_to_dict(hpm.key(c))) for c in ("hl", "ll"))
+    with pytest.raises(ValueError, match="world"):
+        chdlite.configs.DataConfig(world="mujoco")
+    with pytest.raises(ValueError, match="named maze"):
+        data_lib.generate_demonstrations([[1, 1, 1, 1], [1, 0, 0, 1], [1, 1, 1, 1]], n_steps=10, world="pointmaze")

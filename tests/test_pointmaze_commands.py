@@ -1,4 +1,4 @@
-"""The guided flat Diffuser (chdlite.flat_value) and its tuning command (chdlite.diffuser_recipe)."""
+"""The commands behind chapter 8: the guided flat Diffuser (chdlite.flat_value) and its tuning (chdlite.diffuser_recipe), the Fig. 11 gallery, the transfer gap."""
 import json
 
 import numpy as np
@@ -138,3 +138,13 @@ def test_gallery_plans_from_the_papers_cells(tiny, monkeypatch):
     monkeypatch.setattr(gallery, "PAPER_CASES", {"bad": ((0, 0),)})
     with pytest.raises(ValueError, match="wall|free"):
         gallery.run("large", "pymunk", methods=("diffuser",), planners={"diffuser": planner})
+
+
+def test_transfer_trains_on_pointmaze_demonstrations(isolated_cache, monkeypatch, tmp_path):
+    from chdlite import transfer
+    monkeypatch.setattr(transfer, "REPO_ROOT", tmp_path)      # no committed worlds file: nothing to pair
+    res = transfer.run(["umaze"], episodes=2, methods=("diffuser",), overrides=TINY)
+    (r,) = res["runs"]
+    assert r["config"]["data"]["world"] == "pointmaze" and r["paired_vs_twin_trained"] is None
+    assert len(r["returns"]) == 2 and r["from_cache"] is False
+    assert "diffuser" in transfer.table(res)

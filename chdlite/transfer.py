@@ -32,25 +32,29 @@ from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, stored
 METHODS = ("diffuser", "bhd", "chd")
 
 
-def pointmaze_trained(name: str, budget: str = "default", **overrides):
+def pointmaze_trained(name: str, budget: str = "default", data_world: str = "pointmaze", **overrides):
     """The registered config ``name`` (with field ``overrides``) with its demonstrations made in
-    PointMaze."""
+    ``data_world`` (PointMaze; the twin for the control row, with another training ``seed``)."""
     cfg = chdlite.configs.get(name, budget, **overrides)
-    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, world="pointmaze"))
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, world=data_world))
 
 
 def run(mazes: Sequence[str], *, episodes: int = 150, seed: int = 0, budget: str = "default",
         methods: Sequence[str] = METHODS, task: str = "maze2d", out: Optional[Path] = None, command: str = "",
-        overrides: Optional[dict] = None) -> dict:
-    """``overrides``: config fields replaced in every planner (tests train tiny ones)."""
+        overrides: Optional[dict] = None, data_world: str = "pointmaze") -> dict:
+    """``overrides``: config fields replaced in every planner (tests train tiny ones; the
+    control row, ``data_world="pymunk"`` with ``{"seed": 1}``, retrains the twin's planners with
+    another training seed, so its paired difference is what two training runs of one recipe
+    differ by)."""
     commit, dirty = git_state()
     twin_runs = worlds.committed_runs(budget, "pointmaze", REPO_ROOT)
     res = {"schema": 1, "command": command, "budget": budget, "commit": commit, "dirty": dirty,
            "machine": machine_info(), "torch_threads": torch.get_num_threads(), "episodes": episodes, "seed": seed,
-           "task": task, "world": "pointmaze", "runs": []}
+           "task": task, "world": "pointmaze", "data_world": data_world, "overrides": dict(overrides or {}),
+           "runs": []}
     for maze in mazes:
         for method in methods:
-            cfg = pointmaze_trained(f"{method}-{maze}", budget, **(overrides or {}))
+            cfg = pointmaze_trained(f"{method}-{maze}", budget, data_world, **(overrides or {}))
             planner = chdlite.train(cfg, progress=False)
             train_seconds, from_cache = stored_train_seconds(planner)
             s = evaluate(planner, worlds.env_id(maze, "pointmaze"), episodes=episodes, seed=seed, task=task,
@@ -87,14 +91,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--budget", default="default", choices=["default", "full"])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--data-world", default="pointmaze", choices=["pointmaze", "pymunk"],
+                    help="where the demonstrations are made (pymunk with --model-seed: the control row)")
+    ap.add_argument("--model-seed", type=int, default=None, help="the planners' training seed (default: registered)")
     ap.add_argument("--out", default=None, help="default: results/transfer-<budget>-<mazes>.json")
     a = ap.parse_args(argv)
     if a.episodes < 2:
         ap.error("--episodes must be >= 2")
     torch.set_num_threads(a.threads)
     out = Path(a.out) if a.out else REPO_ROOT / "results" / f"transfer-{a.budget}-{'-'.join(a.mazes)}.json"
+    if a.data_world == "pymunk" and a.model_seed is None:
+        ap.error("--data-world pymunk retrains the committed twin planners: give --model-seed (another training seed)")
     res = run(a.mazes, episodes=a.episodes, seed=a.seed, budget=a.budget, methods=a.methods, out=out,
-              command="python -m chdlite.transfer " + " ".join(sys.argv[1:]))
+              command="python -m chdlite.transfer " + " ".join(sys.argv[1:]), data_world=a.data_world,
+              overrides=None if a.model_seed is None else {"seed": a.model_seed})
     print(table(res))
     print(f"\nwrote {out}")
     return 0

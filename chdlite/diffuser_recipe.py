@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-import numpy as np
 import torch
 
 import chdlite
@@ -90,11 +89,11 @@ def validate(maze: str, *, val_episodes: int, val_seed: int = VAL_SEED, budget: 
         planner, seconds = build(maze, fields, budget, value)
         for setting in guidance:
             t0 = time.perf_counter()
-            s = _scores(planner.with_options(**setting), maze, "pymunk", "maze2d", val_episodes, val_seed)
-            d = d4rl_normalized(s.returns, maze)
+            sm = worlds.score_summary(_scores(planner.with_options(**setting), maze, "pymunk", "maze2d",
+                                              val_episodes, val_seed))
             rows.append({"candidate": label, "fields": fields, "guidance": setting, "train_seconds": seconds,
-                         "d4rl_mean": float(d.mean()), "d4rl_se": float(d.std(ddof=1) / np.sqrt(d.size)),
-                         "success": float(s.success.mean()), "eval_seconds": time.perf_counter() - t0})
+                         "d4rl_mean": sm["d4rl_mean"], "d4rl_se": sm["d4rl_se"], "success": sm["success_rate"],
+                         "eval_seconds": time.perf_counter() - t0})
     best = max(range(len(rows)), key=lambda k: (rows[k]["d4rl_mean"], -k))
     return {"validation": rows, "chosen": rows[best]}
 
@@ -111,12 +110,9 @@ def test(maze: str, chosen: dict, *, episodes: int, seed: int = 0, budget: str =
         for task in TASKS:
             t0 = time.perf_counter()
             s = _scores(planner, maze, world, task, episodes, seed)
-            d = d4rl_normalized(s.returns, maze)
             run = {"maze": maze, "task": task, "world": world, "episodes": episodes, "seed": seed,
                    "returns": s.returns, "success": s.success, "start_cells": s.start_cells,
-                   "goal_cells": s.goal_cells, "d4rl_mean": float(d.mean()), "d4rl_std": float(d.std(ddof=1)),
-                   "d4rl_se": float(d.std(ddof=1) / np.sqrt(d.size)), "success_rate": float(s.success.mean()),
-                   "eval_seconds": time.perf_counter() - t0,
+                   "goal_cells": s.goal_cells, **worlds.score_summary(s), "eval_seconds": time.perf_counter() - t0,
                    "paired": worlds.paired_with_runs(s, maze, task, registered)}
             out.append(run)
     return out

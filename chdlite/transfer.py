@@ -20,7 +20,6 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-import numpy as np
 import torch
 
 import chdlite
@@ -59,13 +58,11 @@ def run(mazes: Sequence[str], *, episodes: int = 150, seed: int = 0, budget: str
             train_seconds, from_cache = stored_train_seconds(planner)
             s = evaluate(planner, worlds.env_id(maze, "pointmaze"), episodes=episodes, seed=seed, task=task,
                          reference=False, progress=False)
-            d = d4rl_normalized(s.returns, maze)
             res["runs"].append({
                 "maze": maze, "method": method, "config": jsonable(cfg), "train_seconds": train_seconds,
                 "from_cache": from_cache,
                 "returns": s.returns, "success": s.success, "start_cells": s.start_cells, "goal_cells": s.goal_cells,
-                "d4rl_mean": float(d.mean()), "d4rl_std": float(d.std(ddof=1)),
-                "d4rl_se": float(d.std(ddof=1) / np.sqrt(d.size)), "success_rate": float(s.success.mean()),
+                **worlds.score_summary(s),
                 # trained in PointMaze - trained in the twin, both scored in PointMaze
                 "paired_vs_twin_trained": worlds.paired_with_runs(s, maze, task, twin_runs, (method,)).get(method)})
             if out is not None:

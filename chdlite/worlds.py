@@ -74,6 +74,14 @@ def committed_runs(budget: str, world: str, root=None) -> dict:
     return {(r["maze"], r["task"], r["method"]): r for r in json.loads(path.read_text(encoding="utf-8"))["runs"]}
 
 
+def score_summary(scores) -> dict:
+    """The D4RL score (mean, std, se) and success rate of a :class:`~chdlite.evaluation.Scores`,
+    under the keys the chapter-8 command files use (``Scores.summary`` computes them)."""
+    s = scores.summary()
+    return {"d4rl_mean": s["d4rl_score_mean"], "d4rl_std": s["d4rl_score_std"], "d4rl_se": s["d4rl_score_se"],
+            "success_rate": s["success_rate"]}
+
+
 def paired_with_runs(scores, maze: str, task: str, runs: dict, methods=("diffuser", "bhd", "chd")) -> dict:
     """{method: {"d4rl", "success"}}: the paired differences (``scores`` - the run) against each
     run of :func:`committed_runs` that scored the same episodes; a run of another length is

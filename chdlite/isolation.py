@@ -4,6 +4,8 @@
     python -m chdlite.isolation --mazes large --lls hl_x0 --out a.json    # the LLs side by side,
     python -m chdlite.isolation --mazes large --lls faithful --out b.json # one thread each, then
     python -m chdlite.isolation --merge a.json b.json --out results/isolation-default-large.json
+    python -m chdlite.isolation --mazes umaze medium --lls hl_x0 --model-seed 1   # another training run:
+                                                  # results/isolation-seed1-default-umaze-medium.json
 
 CHD differs from BHD in three places at once: the sampler (both levels denoised together,
 the LL reading the HL's current subgoals), the classifier (Eq. 13's coupled segment classifier
@@ -35,7 +37,9 @@ Selection: BHD's lambda_g and CHD's settings (:data:`CHD_GRID`, which holds the 
 settings; for the faithful LL crossed with the classifier-free guidance weights) are chosen on
 validation episodes (seeds from ``val_seed``) by mean D4RL score; the ablations inherit the
 chosen settings and only switch their part off; the test episodes (seeds from ``seed``) never
-enter a choice. Every test plan is measured for coherence (:mod:`chdlite.coherence`) and the
+enter a choice. ``model_seed`` retrains every planner of the table (the flat one included) with
+another training seed on the same demonstrations and repeats the whole procedure, selection
+included, so that the effects can be read against the spread between training runs. Every test plan is measured for coherence (:mod:`chdlite.coherence`) and the
 BHD plans that cross a wall or put a subgoal in one are paired with CHD's plan of the same
 episode (:func:`chdlite.coherence.repair_cases`).
 """
@@ -99,15 +103,20 @@ def _row(name, scores, layout, setting, extra=None):
 
 def run_maze(maze: str, *, episodes: int, val_episodes: int, seed: int = 0, val_seed: int = VAL_SEED,
              budget: str = "default", lls: Sequence[str] = tuple(LLS), overrides: Optional[dict] = None,
-             progress: bool = False) -> dict:
+             model_seed: Optional[int] = None, progress: bool = False) -> dict:
     """Every row of the module docstring on ``maze``; ``overrides``: model fields for every
-    hierarchical config (tests use tiny networks)."""
+    hierarchical config (tests use tiny networks); ``model_seed``: the training seed of every
+    planner (None: the registered one)."""
     layout = get_layout(maze)
     over = dict(overrides or {})
+    if model_seed is not None:
+        if "seed" in over:
+            raise ValueError("give the training seed once: as model_seed or in overrides, not both")
+        over["seed"] = int(model_seed)
     env_id = chdlite.configs.get(f"bhd-{maze}", budget, **over).env_id
     out = {"maze": maze, "rows": {}, "selection": {}, "effects": {}, "repair": {}}
 
-    flat_over = {k: v for k, v in over.items() if k == "train_steps"}
+    flat_over = {k: v for k, v in over.items() if k in ("train_steps", "seed")}
     flat = chdlite.train(chdlite.configs.get(f"diffuser-{maze}", budget, **flat_over), progress=progress)
     common = {"diffuser": _row("diffuser", _evaluate(flat, env_id, episodes, seed, progress), layout, {})}
 
@@ -146,8 +155,8 @@ def run_maze(maze: str, *, episodes: int, val_episodes: int, seed: int = 0, val_
 
 def run(mazes: Sequence[str], *, episodes: int = 200, val_episodes: int = 30, seed: int = 0,
         val_seed: int = VAL_SEED, budget: str = "default", lls: Sequence[str] = tuple(LLS),
-        overrides: Optional[dict] = None, out: Optional[Path] = None, command: str = "",
-        progress: bool = True) -> dict:
+        overrides: Optional[dict] = None, model_seed: Optional[int] = None, out: Optional[Path] = None,
+        command: str = "", progress: bool = True) -> dict:
     """:func:`run_maze` on every maze, written to ``out`` after each maze."""
     check_seed_split(seed, episodes, val_seed, val_episodes)
     unknown = set(lls) - set(LLS)
@@ -156,14 +165,15 @@ def run(mazes: Sequence[str], *, episodes: int = 200, val_episodes: int = 30, se
     commit, dirty = git_state()
     res = {"schema": SCHEMA, "complete": False, "command": command, "budget": budget, "commit": commit,
            "dirty": dirty, "machine": machine_info(), "torch_threads": torch.get_num_threads(), "seed": seed,
-           "episodes": episodes, "val_seed": val_seed, "val_episodes": val_episodes, "lls": list(lls),
+           "episodes": episodes, "val_seed": val_seed, "val_episodes": val_episodes, "model_seed": model_seed,
+           "lls": list(lls),
            "llspec": LLS, "selection_rule": "the grid setting with the best mean D4RL score on the validation episodes",
            "mazes": []}
     t0 = time.perf_counter()
     for maze in mazes:
         res["mazes"].append(run_maze(maze, episodes=episodes, val_episodes=val_episodes, seed=seed,
                                      val_seed=val_seed, budget=budget, lls=lls, overrides=overrides,
-                                     progress=progress))
+                                     model_seed=model_seed, progress=progress))
         res["wall_seconds"] = time.perf_counter() - t0
         if out is not None:
             write_json_atomic(out, jsonable(res))
@@ -174,7 +184,7 @@ def run(mazes: Sequence[str], *, episodes: int = 200, val_episodes: int = 30, se
 
 
 COMMON_ROWS = ("diffuser", "bhd")      # the rows every LL's table shares (run once per maze)
-SPLIT_FIELDS = ("schema", "budget", "seed", "episodes", "val_seed", "val_episodes", "commit", "dirty")
+SPLIT_FIELDS = ("schema", "budget", "seed", "episodes", "val_seed", "val_episodes", "model_seed", "commit", "dirty")
 
 
 def merge(parts: Sequence[dict]) -> dict:
@@ -240,7 +250,7 @@ def summary(results) -> dict:
                       "rows": {ll: {name: row(r) for name, r in rows.items()} for ll, rows in m["rows"].items()},
                       "repair": {ll: {k: (len(v) if isinstance(v, list) else v) for k, v in rp.items()}
                                  for ll, rp in m["repair"].items()}})
-    keep = ("command", "budget", "commit", "dirty", "seed", "episodes", "val_seed", "val_episodes", "lls",
+    keep = ("command", "budget", "commit", "dirty", "seed", "episodes", "val_seed", "val_episodes", "model_seed", "lls",
             "llspec", "selection_rule")
     return {**{k: results.get(k) for k in keep}, "mazes": mazes}
 
@@ -251,7 +261,9 @@ def table(results) -> str:
     paired effects and the repair rate."""
     if isinstance(results, (str, Path)):
         results = json.loads(Path(results).read_text(encoding="utf-8"))
-    lines = [f"{results['episodes']} paired test episodes (seeds {results['seed']}..), settings chosen on "
+    ms = results.get("model_seed")
+    lines = [f"{'' if ms is None else f'training seed {ms}: '}"
+             f"{results['episodes']} paired test episodes (seeds {results['seed']}..), settings chosen on "
              f"{results['val_episodes']} validation episodes (seeds {results['val_seed']}..); commit "
              f"{str(results.get('commit'))[:10]}{' (dirty)' if results.get('dirty') else ''}"
              f"{'' if results.get('complete') else '  [PARTIAL]'}"]
@@ -280,7 +292,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_split_arguments(ap, episodes=200)
     ap.add_argument("--lls", nargs="+", default=list(LLS), choices=list(LLS))
-    ap.add_argument("--out", default=None, help="default: results/isolation-<budget>-<mazes>.json")
+    ap.add_argument("--model-seed", type=int, default=None,
+                    help="retrain every planner with this training seed (default: the registered one)")
+    ap.add_argument("--out", default=None,
+                    help="default: results/isolation-[seed<k>-]<budget>-<mazes>.json")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
                     help="write one file from runs that split --lls (needs --out); runs nothing")
     a = ap.parse_args(argv)
@@ -295,9 +310,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if a.episodes < 2 or a.val_episodes < 1:
         ap.error("--episodes must be >= 2 and --val-episodes >= 1")
     torch.set_num_threads(a.threads)
-    out = Path(a.out) if a.out else REPO_ROOT / "results" / f"isolation-{a.budget}-{'-'.join(a.mazes)}.json"
+    # another training run's file keeps out of the registered one's glob (isolation-<budget>-*.json)
+    prefix = "isolation-" if a.model_seed is None else f"isolation-seed{a.model_seed}-"
+    out = Path(a.out) if a.out else REPO_ROOT / "results" / f"{prefix}{a.budget}-{'-'.join(a.mazes)}.json"
     res = run(a.mazes, episodes=a.episodes, val_episodes=a.val_episodes, seed=a.seed, val_seed=a.val_seed,
-              budget=a.budget, lls=a.lls, out=out, command="python -m chdlite.isolation " + " ".join(sys.argv[1:]))
+              budget=a.budget, lls=a.lls, model_seed=a.model_seed, out=out, command="python -m chdlite.isolation " + " ".join(sys.argv[1:]))
     print(table(res))
     print(f"\nwrote {out}")
     return 0

@@ -78,3 +78,22 @@ def test_merge_joins_runs_that_split_the_lls_and_refuses_unpaired_parts(tiny_run
         isolation.merge([a, other])
     with pytest.raises(ValueError, match="not complete"):
         isolation.merge([a, dict(b, complete=False)])
+
+
+def test_model_seed_retrains_every_planner_and_is_recorded(isolated_cache, tiny_run, tmp_path):
+    res0, _ = tiny_run
+    with pytest.raises(ValueError, match="training seed once"):
+        isolation.run(["umaze"], episodes=2, val_episodes=1, overrides={**TINY, "seed": 1}, model_seed=1,
+                      progress=False)
+    res1 = isolation.run(["umaze"], episodes=3, val_episodes=1, overrides=TINY, model_seed=1, lls=["hl_x0"],
+                         out=tmp_path / "iso1.json", progress=False)
+    assert res1["model_seed"] == 1 and res0["model_seed"] is None
+    assert isolation.summary(tmp_path / "iso1.json")["model_seed"] == 1
+    assert isolation.table(res1).startswith("training seed 1: ")
+    rows0, rows1 = res0["mazes"][0]["rows"]["hl_x0"], res1["mazes"][0]["rows"]["hl_x0"]
+    np.testing.assert_array_equal(rows0["bhd"]["start_cells"], rows1["bhd"]["start_cells"])   # same episodes
+    # other networks: the flat planner's and BHD's plans (and so their scores or plan lengths) change
+    for name in ("diffuser", "bhd"):
+        a = [c["path_length"] for c in rows0[name]["coherence"]]
+        b = [c["path_length"] for c in rows1[name]["coherence"]]
+        assert a != b, name

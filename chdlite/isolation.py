@@ -255,6 +255,51 @@ def summary(results) -> dict:
     return {**{k: results.get(k) for k in keep}, "mazes": mazes}
 
 
+def across_training_runs(parts: Sequence, ll: str = "hl_x0") -> dict:
+    """The isolation effects of several training runs side by side (the registered file and the
+    ``--model-seed`` ones): per maze that every part holds, ``{"seeds": [...], "effects": {name:
+    {"per_seed": [{"mean", "se"}], "mean", "sd", "se"}}, "rows": {row: [D4RL mean per seed]},
+    "chosen": [CHD's chosen setting per seed]}``. The across-run ``mean`` is the average of the
+    per-run effects and its ``se`` is their standard deviation over sqrt(runs): the training run,
+    not the episode, is the unit, so it carries both the episode noise and the spread between runs.
+    The parts must be complete, share their test and validation episodes, and hold distinct
+    training seeds (a registered file, ``model_seed`` None, counts as the configs' seed)."""
+    parts = [json.loads(Path(p).read_text(encoding="utf-8")) if isinstance(p, (str, Path)) else p for p in parts]
+    if len(parts) < 2:
+        raise ValueError(f"across_training_runs needs at least two runs, got {len(parts)}")
+    for k, p in enumerate(parts):
+        if not p.get("complete"):
+            raise ValueError(f"part {k} is not complete (a run was interrupted)")
+        for f in ("budget", "seed", "episodes", "val_seed", "val_episodes"):
+            if p.get(f) != parts[0].get(f):
+                raise ValueError(f"part {k} differs from part 0 in {f!r}: not the same episodes")
+        if ll not in p["lls"]:
+            raise ValueError(f"part {k} has no {ll!r} LL (it ran {p['lls']})")
+    registered = chdlite.configs.get("bhd-umaze", parts[0]["budget"]).seed
+    seeds = [registered if p.get("model_seed") is None else int(p["model_seed"]) for p in parts]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"the parts repeat a training seed: {seeds}")
+    out = {}
+    for name in dict.fromkeys(m["maze"] for p in parts for m in p["mazes"]):
+        mazes = [next((m for m in p["mazes"] if m["maze"] == name), None) for p in parts]
+        if any(m is None for m in mazes):
+            continue                                   # a maze only some runs hold is not compared
+        ref = mazes[0]["rows"][ll]["bhd"]["start_cells"]
+        if any(not np.array_equal(m["rows"][ll]["bhd"]["start_cells"], ref) for m in mazes):
+            raise ValueError(f"{name}: the runs' test episodes start in different cells: not paired")
+        effects = {}
+        for e, _, _ in EFFECTS:
+            per = [next(x for x in m["effects"][ll] if x["effect"] == e) for m in mazes]
+            means = np.array([x["mean"] for x in per])
+            sd = float(means.std(ddof=1))
+            effects[e] = {"per_seed": [{"mean": x["mean"], "se": x["se"]} for x in per], "mean": float(means.mean()),
+                          "sd": sd, "se": sd / np.sqrt(len(means))}
+        out[name] = {"seeds": seeds, "effects": effects,
+                     "rows": {r: [float(np.mean(m["rows"][ll][r]["d4rl"])) for m in mazes] for r in mazes[0]["rows"][ll]},
+                     "chosen": [m["selection"][f"chd/{ll}"]["chosen"] for m in mazes]}
+    return out
+
+
 def table(results) -> str:
     """Per maze and LL: each row's success, D4RL (mean ± s.e.), planned path length, share of
     plans crossing a wall, tracked wall contacts and steps to the goal (medians); then the

@@ -97,3 +97,19 @@ def test_model_seed_retrains_every_planner_and_is_recorded(isolated_cache, tiny_
         a = [c["path_length"] for c in rows0[name]["coherence"]]
         b = [c["path_length"] for c in rows1[name]["coherence"]]
         assert a != b, name
+    # the two training runs side by side: per-run effects as recorded, their mean and spread
+    both = isolation.across_training_runs([res0, tmp_path / "iso1.json"])["umaze"]
+    assert both["seeds"] == [0, 1] and len(both["rows"]["bhd"]) == 2
+    for e in ("schedule", "total"):
+        rec = [{"mean": x["mean"], "se": x["se"]} for r in (res0, res1)
+               for x in r["mazes"][0]["effects"]["hl_x0"] if x["effect"] == e]
+        assert both["effects"][e]["per_seed"] == rec
+        means = [x["mean"] for x in rec]
+        assert both["effects"][e]["mean"] == pytest.approx(np.mean(means))
+        assert both["effects"][e]["se"] == pytest.approx(np.std(means, ddof=1) / np.sqrt(2))
+    with pytest.raises(ValueError, match="repeat a training seed"):
+        isolation.across_training_runs([res0, res0])
+    with pytest.raises(ValueError, match="not the same episodes"):
+        isolation.across_training_runs([res0, dict(res1, episodes=4)])
+    with pytest.raises(ValueError, match="no 'faithful' LL"):
+        isolation.across_training_runs([res0, res1], ll="faithful")

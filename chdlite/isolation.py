@@ -39,9 +39,10 @@ validation episodes (seeds from ``val_seed``) by mean D4RL score; the ablations 
 chosen settings and only switch their part off; the test episodes (seeds from ``seed``) never
 enter a choice. ``model_seed`` retrains every planner of the table (the flat one included) with
 another training seed on the same demonstrations and repeats the whole procedure, selection
-included, so that the effects can be read against the spread between training runs. Every test plan is measured for coherence (:mod:`chdlite.coherence`) and the
-BHD plans that cross a wall or put a subgoal in one are paired with CHD's plan of the same
-episode (:func:`chdlite.coherence.repair_cases`).
+included, so that the effects can be read against the spread between training runs
+(:func:`across_training_runs`). Every test plan is measured for coherence
+(:mod:`chdlite.coherence`) and the BHD plans that cross a wall or put a subgoal in one are
+paired with CHD's plan of the same episode (:func:`chdlite.coherence.repair_cases`).
 """
 from __future__ import annotations
 
@@ -275,7 +276,7 @@ def across_training_runs(parts: Sequence, ll: str = "hl_x0") -> dict:
                 raise ValueError(f"part {k} differs from part 0 in {f!r}: not the same episodes")
         if ll not in p["lls"]:
             raise ValueError(f"part {k} has no {ll!r} LL (it ran {p['lls']})")
-    registered = chdlite.configs.get("bhd-umaze", parts[0]["budget"]).seed
+    registered = chdlite.configs.get(f"bhd-{parts[0]['mazes'][0]['maze']}", parts[0]["budget"]).seed
     seeds = [registered if p.get("model_seed") is None else int(p["model_seed"]) for p in parts]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"the parts repeat a training seed: {seeds}")

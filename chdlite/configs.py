@@ -21,6 +21,7 @@ from typing import Callable, Dict, Optional, Tuple
 from chdlite.data import SEGMENT_REWARDS
 from chdlite.envs.maps import ENV_IDS
 from chdlite.self_conditioning import check_supported
+from chdlite.training import LR_SCHEDULES
 
 BUDGETS = ("default", "full")
 # bump when a change to the code makes old checkpoints of the same config invalid
@@ -244,6 +245,9 @@ class HierConfig:
     ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
     ``hl_lr`` / ``hl_train_steps`` (the HL's own learning rate and steps where they differ from
     ``lr`` / ``train_steps``: the Large maze's HL needs more than its LL, ``chdlite.recipe``),
+    ``hl_lr_schedule`` (the HL's learning-rate schedule, ``training.lr_at``: ``"constant"``, the
+    paper's and Diffuser's, or ``"cosine"`` decay to 0 over its steps, a candidate of
+    ``chdlite.recipe``),
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
     ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts; the
     paper's appendices disagree. ``"goal"``, the default: a segment's steps before the plan's
@@ -294,6 +298,7 @@ class HierConfig:
     train_steps: int = _model(3000, key=(HL, LL))
     hl_lr: Optional[float] = _model(None, key=(HL,), derived=True)        # None: ``lr``
     hl_train_steps: Optional[int] = _model(None, key=(HL,), derived=True)  # None: ``train_steps``
+    hl_lr_schedule: str = _model("constant", key=(HL,), derived=True)     # "constant" | "cosine"
     cls_train_steps: int = _model(2000, key=(CLS,), as_="train_steps")
     snapshot_every: int = _model(0, key=(HL, LL))      # keep HL / LL EMA snapshots (learning curves)
     ema_decay: float = _model(0.995)
@@ -344,6 +349,8 @@ class HierConfig:
         if self.hl_train_steps is not None and (isinstance(self.hl_train_steps, bool) or
                                                 not isinstance(self.hl_train_steps, int) or self.hl_train_steps < 1):
             raise ValueError(f"hl_train_steps must be a positive integer or None, got {self.hl_train_steps!r}")
+        if self.hl_lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"hl_lr_schedule must be one of {LR_SCHEDULES}, got {self.hl_lr_schedule!r}")
         if not 0.0 <= self.cls_mismatch < 1.0:
             raise ValueError(f"cls_mismatch must be in [0, 1), got {self.cls_mismatch}")
         if self.cls_mismatch > 0 and self.segment_reward != "subgoal":
@@ -406,9 +413,11 @@ class HierConfig:
         if component == LL:
             return {"ll_input": self.ll_input, "cond_vector": self.ll_cond_vector, **sc}
         if component == HL:
-            # replace the shared entries, so hl_lr == lr names the same model as hl_lr None
+            # replace the shared entries, so hl_lr == lr names the same model as hl_lr None; the
+            # schedule enters only when it is not the constant one the older models were trained with
             lr, steps = self.hl_optimisation
-            return {"lr": lr, "train_steps": steps, **sc}
+            sched = {} if self.hl_lr_schedule == "constant" else {"lr_schedule": self.hl_lr_schedule}
+            return {"lr": lr, "train_steps": steps, **sched, **sc}
         if component == CLS:
             # the HL classifier always regresses the window's return (steps before the goal)
             out = {"mode": mode, "goal_input": bool(self.cls_goal_input) and mode == "segment"}

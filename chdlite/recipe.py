@@ -48,6 +48,10 @@ CANDIDATES = (
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 6000}),
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000}),
+    # the registered Large recipe with its learning rate decayed to 0 (training.lr_at): the same
+    # cost; the constant rate leaves the last iterates (and their EMA) noisy
+    ("HL: width 64, lr 3e-3 cosine decay, batch 256, 12000 steps",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "hl_lr_schedule": "cosine"}),
 )
 
 
@@ -153,12 +157,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--maze", default="large", choices=["umaze", "medium", "large"])
     ap.add_argument("--val-episodes", type=int, default=30)
     ap.add_argument("--budget", default="default", choices=["default", "full"])
+    ap.add_argument("--only", nargs="+", default=None, metavar="NAME",
+                    help="run only these candidates (names of CANDIDATES; needs --out, and no expert row)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    candidates = CANDIDATES
+    if a.only is not None:
+        names = [n for n, _ in CANDIDATES]
+        unknown = [n for n in a.only if n not in names]
+        if unknown:
+            ap.error(f"--only: no candidate named {unknown}; the candidates are {names}")
+        if a.out is None:
+            ap.error("--only writes a partial table: give it its own --out, so the full file is not overwritten")
+        candidates = tuple(c for c in CANDIDATES if c[0] in a.only)
     torch.set_num_threads(1)
     out = Path(a.out) if a.out else REPO_ROOT / "results" / f"recipe-{a.budget}-{a.maze}.json"
-    res = run(a.maze, val_episodes=a.val_episodes, budget=a.budget, out=out,
-              command="python -m chdlite.recipe " + " ".join(sys.argv[1:]))
+    res = run(a.maze, candidates, val_episodes=a.val_episodes, budget=a.budget, out=out,
+              expert_row=a.only is None, command="python -m chdlite.recipe " + " ".join(sys.argv[1:]))
     print(table(res))
     print(f"\nwrote {out}")
     return 0

@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 import os
 import time
 from contextlib import contextmanager
@@ -123,17 +124,36 @@ class FitResult:
 
 LossFn = Callable[[int, torch.Generator], Dict[str, torch.Tensor]]
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_at(step: int, steps: int, lr: float, lr_warmup: int = 0, lr_schedule: str = "constant") -> float:
+    """The learning rate of optimizer step ``step`` (1-based) of ``steps``.
+
+    A linear warm-up over the first ``lr_warmup`` steps, times the schedule's factor:
+    ``"constant"`` 1; ``"cosine"`` (Loshchilov and Hutter 2017, without restarts)
+    (1 + cos(pi (step - 1) / steps)) / 2, which falls from 1 at the first step towards 0 at
+    the last, so the final weights (and their EMA) average over small steps only.
+    """
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
+    factor = min(1.0, step / lr_warmup) if lr_warmup else 1.0
+    if lr_schedule == "cosine":
+        factor *= 0.5 * (1.0 + math.cos(math.pi * (step - 1) / steps))
+    return lr * factor
+
 
 def fit(modules: Dict[str, nn.Module], loss_fn: LossFn, *, steps: int, lr: float, generator: torch.Generator,
         ema_decay: float = 0.995, grad_clip: Optional[float] = None, snapshot_every: int = 0,
         desc: str = "training", log_every: int = 10, progress: bool = True,
-        lr_warmup: int = 0) -> FitResult:
+        lr_warmup: int = 0, lr_schedule: str = "constant") -> FitResult:
     """Minimise ``sum(loss_fn(step, generator).values())`` with Adam over all ``modules``.
 
     Args:
         modules: name -> module, all trained jointly by one optimizer.
         loss_fn: returns a dict of named scalar losses for one batch (drawn from ``generator``).
-        steps: number of optimizer steps; lr: Adam learning rate; lr_warmup: linear warm-up steps.
+        steps: number of optimizer steps; lr: Adam learning rate; lr_warmup: linear warm-up steps;
+            lr_schedule: ``"constant"`` or ``"cosine"`` decay over the steps (:func:`lr_at`).
         ema_decay: EMA decay applied after every step.
         snapshot_every: if > 0, keep the EMA state dicts every that many steps (learning curves).
         log_every: record the mean loss over this many steps in ``history``.
@@ -142,14 +162,16 @@ def fit(modules: Dict[str, nn.Module], loss_fn: LossFn, *, steps: int, lr: float
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
     with torch_threads(train_threads()):
         return _fit(modules, loss_fn, steps=steps, lr=lr, generator=generator, ema_decay=ema_decay,
                     grad_clip=grad_clip, snapshot_every=snapshot_every, desc=desc, log_every=log_every,
-                    progress=progress, lr_warmup=lr_warmup)
+                    progress=progress, lr_warmup=lr_warmup, lr_schedule=lr_schedule)
 
 
 def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapshot_every, desc, log_every,
-         progress, lr_warmup) -> FitResult:
+         progress, lr_warmup, lr_schedule) -> FitResult:
     params = [p for m in modules.values() for p in m.parameters()]
     # the fused CPU kernel: one pass over all parameters instead of a loop over ~150 tensors
     opt = torch.optim.Adam(params, lr=lr, fused=True)
@@ -162,9 +184,9 @@ def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapsh
     t0 = time.perf_counter()
     bar = tqdm(range(1, steps + 1), desc=desc, disable=not progress, mininterval=2.0, dynamic_ncols=True)
     for step in bar:
-        if lr_warmup:
+        if lr_warmup or lr_schedule != "constant":
             for group in opt.param_groups:
-                group["lr"] = lr * min(1.0, step / lr_warmup)
+                group["lr"] = lr_at(step, steps, lr, lr_warmup, lr_schedule)
         losses = loss_fn(step, generator)
         total = sum(losses.values())
         if not torch.isfinite(total):

@@ -24,7 +24,8 @@ def _other_value(cfg, name):
                "ll_subgoal_input": "cond" if v != "cond" else "cond+inpaint",
                "classifier": "none" if v != "none" else "hl", "schedule_mode": "sync" if v == "async" else "async",
                "parallel": "serial" if v == "threads" else "threads", "t_max": None if v is not None else 3,
-               "intra_op_threads": 1 if v is None else None, "segment_reward": "subgoal" if v == "goal" else "goal"}
+               "intra_op_threads": 1 if v is None else None, "segment_reward": "subgoal" if v == "goal" else "goal",
+               "hl_lr_schedule": "cosine" if v == "constant" else "constant"}
     if name == "data":
         return dataclasses.replace(v, seed=v.seed + 1)
     if name in ("hl_lr", "hl_train_steps"):           # None means "the shared value"
@@ -93,7 +94,12 @@ def test_hl_lr_and_steps_replace_the_shared_ones_in_the_hl_key_only():
     assert own.hl_optimisation == (3e-3, 5000) and cfg.hl_optimisation == (cfg.lr, cfg.train_steps)
     assert own.key("hl")["lr"] == 3e-3 and own.key("hl")["train_steps"] == 5000
     assert own.key("ll") == cfg.key("ll") and own.key("classifier") == cfg.key("classifier")
-    for bad in ({"hl_lr": 0.0}, {"hl_lr": float("nan")}, {"hl_train_steps": 0}, {"hl_train_steps": 2.5}):
+    # a schedule other than the constant one names another HL, and only an HL
+    cos = dataclasses.replace(cfg, hl_lr_schedule="cosine")
+    assert cos.key("hl") != cfg.key("hl") and "lr_schedule" not in cfg.key("hl")
+    assert cos.key("ll") == cfg.key("ll") and cos.key("classifier", "hl") == cfg.key("classifier", "hl")
+    for bad in ({"hl_lr": 0.0}, {"hl_lr": float("nan")}, {"hl_train_steps": 0}, {"hl_train_steps": 2.5},
+                {"hl_lr_schedule": "linear"}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             dataclasses.replace(cfg, **bad)
 

@@ -6,8 +6,8 @@ import torch
 
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.nets import MLPDenoiser
-from chdlite.training import (TRAIN_THREADS_ENV, CheckpointError, cached, fit, load_checkpoint, save_checkpoint,
-                              seed_everything, train_threads)
+from chdlite.training import (TRAIN_THREADS_ENV, CheckpointError, cached, fit, load_checkpoint, lr_at,
+                              save_checkpoint, seed_everything, train_threads)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +49,35 @@ def test_fit_trains_on_train_threads_and_restores_the_callers_count(monkeypatch)
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_lr_schedules_warm_up_then_hold_or_decay():
+    # constant: the linear warm-up, then the base rate
+    assert [lr_at(s, 10, 2.0, lr_warmup=4) for s in (1, 2, 4, 10)] == [0.5, 1.0, 2.0, 2.0]
+    cos = [lr_at(s, 100, 1.0, lr_schedule="cosine") for s in range(1, 101)]
+    assert cos[0] == 1.0 and abs(cos[50] - 0.5) < 1e-12 and 0 < cos[-1] < 1e-3
+    assert all(a > b for a, b in zip(cos, cos[1:]))           # strictly decreasing
+    # warm-up and decay multiply
+    assert lr_at(2, 100, 1.0, lr_warmup=4, lr_schedule="cosine") == 0.5 * cos[1]
+    with pytest.raises(ValueError, match="lr_schedule"):
+        lr_at(1, 10, 1.0, lr_schedule="linear")
+
+
+def test_fit_follows_the_cosine_schedule(monkeypatch):
+    # record the rate each step runs with: the optimizer fit builds is wrapped to expose it
+    made, seen = [], []
+    adam = torch.optim.Adam
+    monkeypatch.setattr(torch.optim, "Adam", lambda *a, **k: made.append(adam(*a, **k)) or made[-1])
+    net = torch.nn.Linear(2, 1)
+
+    def loss_fn(step, g):
+        seen.append(made[0].param_groups[0]["lr"])
+        return {"loss": net(torch.ones(1, 2)).pow(2).sum()}
+
+    fit({"net": net}, loss_fn, steps=6, lr=1.0, generator=seed_everything(0), progress=False, lr_schedule="cosine")
+    assert seen == [lr_at(s, 6, 1.0, lr_schedule="cosine") for s in range(1, 7)]
+    with pytest.raises(ValueError, match="lr_schedule"):
+        fit({"net": net}, loss_fn, steps=2, lr=1.0, generator=seed_everything(0), progress=False, lr_schedule="step")
 
 
 @pytest.mark.parametrize("raw", ["0", "-1", "two", "1.5"])

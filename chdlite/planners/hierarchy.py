@@ -107,7 +107,7 @@ def _train_hl(cfg: HierConfig, progress: bool) -> dict:
     lr, steps = cfg.hl_optimisation
     res = fit({"hl": hl}, loss_fn, steps=steps, lr=lr, generator=gen, ema_decay=cfg.ema_decay,
               desc=f"train {cfg.name} HL", progress=progress, lr_warmup=cfg.lr_warmup,
-              snapshot_every=cfg.snapshot_every)
+              lr_schedule=cfg.hl_lr_schedule, snapshot_every=cfg.snapshot_every)
     return res.checkpoint_parts(hd.normalizer)
 
 

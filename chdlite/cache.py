@@ -83,19 +83,31 @@ def config_hash(obj) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
+# the process's umask, read once at import (reading it means setting it, which is not thread-safe)
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 @contextmanager
 def atomic_write(path, binary: bool = False):
     """Open a temporary file beside ``path`` for writing; on success it replaces ``path`` in one
     step (``os.replace``), on any error it is removed. A reader never sees a half-written file,
-    even when another process writes the same cache entry at the same time."""
+    even when another process writes the same cache entry at the same time. The file gets the
+    mode a plain ``open`` would give it (an existing file keeps its own): the temporary file is
+    created private (0600), and a results file must stay readable by others once committed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        mode = path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        mode = 0o666 & ~_UMASK
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb" if binary else "w") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

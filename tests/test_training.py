@@ -141,3 +141,20 @@ def test_cache_trains_once_then_loads(tmp_path, monkeypatch):
     assert str(tmp_path) in second["path"]
     cached("toy", ToyConfig(steps=31), train)   # any config change retrains
     assert len(calls) == 2
+
+
+def test_atomic_write_gives_a_new_file_the_mode_of_a_plain_open_and_keeps_an_old_files(tmp_path):
+    import os
+    import stat
+
+    from chdlite.cache import atomic_write
+    plain = tmp_path / "plain.json"
+    plain.write_text("{}")
+    with atomic_write(tmp_path / "new.json") as f:
+        f.write("{}")
+    mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)
+    assert mode(tmp_path / "new.json") == mode(plain)      # not the temporary file's private 0600
+    os.chmod(plain, 0o640)
+    with atomic_write(plain) as f:
+        f.write("[]")
+    assert mode(plain) == 0o640 and plain.read_text() == "[]"

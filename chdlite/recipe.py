@@ -134,19 +134,49 @@ def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: i
     return res
 
 
+def load(maze: str, budget: str = "default", folder: Optional[Path] = None) -> Optional[dict]:
+    """The committed recipe search of a maze: ``recipe-<budget>-<maze>.json`` with the candidates
+    of any later partial runs (``recipe-<budget>-<maze>-<name>.json``, written with ``--only``)
+    appended in file-name order. Each candidate carries the ``commit`` and ``machine`` of the run
+    that measured it. None if the main file is missing; parts scored on other validation
+    episodes, or repeating a candidate's name, are refused."""
+    folder = Path(folder) if folder is not None else REPO_ROOT / "results"
+    main = folder / f"recipe-{budget}-{maze}.json"
+    if not main.exists():
+        return None
+    res = json.loads(main.read_text(encoding="utf-8"))
+    for c in res["candidates"]:
+        c.setdefault("commit", res["commit"])
+        c.setdefault("machine", res["machine"])
+    for part in sorted(folder.glob(f"recipe-{budget}-{maze}-*.json")):
+        p = json.loads(part.read_text(encoding="utf-8"))
+        for key in ("maze", "budget", "val_seed", "val_episodes"):
+            if p.get(key) != res.get(key):
+                raise ValueError(f"{part.name}: {key} {p.get(key)!r} differs from {main.name}'s {res.get(key)!r}")
+        names = {c["name"] for c in res["candidates"]}
+        for c in p["candidates"]:
+            if c["name"] in names:
+                raise ValueError(f"{part.name}: candidate {c['name']!r} is already in the table")
+            res["candidates"].append({**c, "commit": p["commit"], "machine": p["machine"]})
+        res.setdefault("parts", []).append({"file": part.name, "commit": p["commit"], "dirty": p["dirty"],
+                                            "command": p["command"]})
+    return res
+
+
 def table(res) -> str:
     if isinstance(res, (str, Path)):
         res = json.loads(Path(res).read_text(encoding="utf-8"))
     lines = [f"BHD on {res['maze']}, {res['val_episodes']} validation episodes (seeds {res['val_seed']}..), "
-             f"commit {str(res.get('commit'))[:10]}",
-             f"{'candidate':48s} {'success':>8s} {'D4RL':>14s} {'subgoal in wall':>16s} {'states in walls':>16s} "
+             f"commit {str(res.get('commit'))[:10]}"
+             + "".join(f"; {q['file']} at {str(q['commit'])[:10]}" for q in res.get("parts", [])),
+             f"{'candidate':60s} {'success':>8s} {'D4RL':>14s} {'subgoal in wall':>16s} {'states in walls':>16s} "
              f"{'unguided success':>17s} {'train s (HL + LL + cls)':>24s}"]
     for c in res["candidates"]:
         d = np.asarray(c["d4rl"], dtype=np.float64)
         ts = c["train_seconds"]
         su = c.get("success_unguided")
         unguided = "" if su is None else f"{100 * np.mean(su):.0f}%"
-        lines.append(f"{c['name']:48s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
+        lines.append(f"{c['name']:60s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
                      f"{100 * c['subgoal_in_wall_rate']:15.0f}% {100 * c['states_in_walls']:15.0f}% {unguided:>17s} "
                      f"{' + '.join(f'{v:.0f}' for v in ts.values()):>24s}")
     return "\n".join(lines)

@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from chdlite import recipe
 from conftest import TINY_HIER as TINY
@@ -39,3 +40,32 @@ def test_large_hl_recipe_changes_only_the_hl_and_the_search_starts_from_the_shar
     assert {k: v for k, v in start.key("hl").items() if k not in ("data", "n_subgoals")} == \
            {k: v for k, v in medium.items() if k not in ("data", "n_subgoals")}
     assert recipe.starting_point("medium") == {} and recipe.starting_point("large", "full") == {}
+
+
+def test_load_appends_partial_runs_with_their_own_commit_and_refuses_mismatched_parts(tmp_path):
+    base = {"maze": "large", "budget": "default", "val_seed": VAL_SEED, "val_episodes": 30, "commit": "aaa",
+            "machine": {"cpu_count": 2}, "dirty": False, "command": "main",
+            "candidates": [{"name": "a", "model": {}}]}
+    (tmp_path / "recipe-default-large.json").write_text(json.dumps(base))
+    assert recipe.load("large", folder=tmp_path)["candidates"][0]["commit"] == "aaa"
+    part = {**base, "commit": "bbb", "command": "part", "candidates": [{"name": "b", "model": {"x": 1}}]}
+    (tmp_path / "recipe-default-large-b.json").write_text(json.dumps(part))
+    res = recipe.load("large", folder=tmp_path)
+    assert [(c["name"], c["commit"]) for c in res["candidates"]] == [("a", "aaa"), ("b", "bbb")]
+    assert res["parts"][0]["file"] == "recipe-default-large-b.json"
+    assert recipe.load("medium", folder=tmp_path) is None
+    (tmp_path / "recipe-default-large-c.json").write_text(json.dumps({**part, "val_episodes": 10}))
+    with pytest.raises(ValueError, match="val_episodes"):
+        recipe.load("large", folder=tmp_path)
+    (tmp_path / "recipe-default-large-c.json").write_text(json.dumps(part))       # "b" again
+    with pytest.raises(ValueError, match="already in the table"):
+        recipe.load("large", folder=tmp_path)
+
+
+def test_only_needs_its_own_out_file_and_a_known_candidate(capsys, tmp_path):
+    for argv, message in ((["--only", "shared CPU recipe"], "own --out"),
+                          (["--only", "no such recipe", "--out", str(tmp_path / "x.json")], "no candidate named")):
+        with pytest.raises(SystemExit):
+            recipe.main(argv)
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "x.json").exists()

@@ -8,7 +8,10 @@ the command trains it (or loads it from the cache), evaluates it on validation e
 from ``chdlite.mechanisms.VAL_SEED``, never the test seeds of the tables), and records success,
 D4RL score, the coherence of its plans (share of plans with an inner subgoal inside a wall,
 states inside walls), the success of the same planner without its HL classifier, and the
-seconds each component took to train (one thread, as its checkpoint recorded them). A row
+seconds each component took to train (one thread, as its checkpoint recorded them). With
+``--test-episodes N`` each HL candidate also gets BHD's HL classifier scale chosen on the
+validation episodes, as the isolation table chooses it, and that choice scored on N test
+episodes (the isolation table's seeds, never seen by a choice). A row
 "LL between expert subgoals" (:class:`ExpertSubgoals`) gives the first candidate's LL the
 expert's own subgoals instead of the HL's, which says whether the HL or the LL limits it. It
 writes ``results/recipe-<budget>-<maze>.json``; :func:`table` prints it.
@@ -30,7 +33,8 @@ from chdlite import coherence
 from chdlite.envs.maps import get_layout
 from chdlite import data as data_lib
 from chdlite.evaluation import ExpertPlanner, evaluate
-from chdlite.mechanisms import VAL_SEED, d4rl_scores
+from chdlite.isolation import BHD_GRID, choose
+from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
 from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
 
 CANDIDATES = (
@@ -96,9 +100,28 @@ def train_seconds(planner) -> dict:
     return {k: float(v["extra"]["train_seconds"]) for k, v in planner.payloads.items() if v is not None}
 
 
+def held_out_test(planner, env_id: str, *, val_episodes: int, val_seed: int, episodes: int, seed: int = 0,
+                  progress: bool = False) -> dict:
+    """BHD's HL classifier scale chosen as the isolation table chooses it (``isolation.BHD_GRID``,
+    best mean validation D4RL) and the choice scored on ``episodes`` test episodes (seeds
+    ``seed``.., the isolation table's, which no choice here sees): ``{"grid", "validation",
+    "chosen", "seed", "success", "d4rl", "start_cells"}``."""
+    check_seed_split(seed, episodes, val_seed, val_episodes)
+    chosen, val = choose(planner, BHD_GRID, env_id, val_episodes, val_seed)
+    s = evaluate(planner.with_options(**chosen), env_id, episodes=episodes, seed=seed, reference=False,
+                 progress=progress)
+    return {"grid": list(BHD_GRID), "validation": val, "chosen": chosen, "seed": seed, "success": s.success,
+            "d4rl": d4rl_scores(s), "start_cells": s.start_cells}
+
+
 def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: int = VAL_SEED,
         budget: str = "default", out: Optional[Path] = None, command: str = "", progress: bool = False,
-        expert_row: bool = True) -> dict:
+        expert_row: bool = True, test_episodes: int = 0, test_seed: int = 0) -> dict:
+    """Train (or load) and score every candidate on the validation episodes; with
+    ``test_episodes`` > 0 also :func:`held_out_test` for each HL candidate (the expert row has
+    no HL to choose a scale for)."""
+    if test_episodes:
+        check_seed_split(test_seed, test_episodes, val_seed, val_episodes)
     layout = get_layout(maze)
     commit, dirty = git_state()
     res = {"maze": maze, "budget": budget, "commit": commit, "dirty": dirty, "machine": machine_info(),
@@ -129,6 +152,10 @@ def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: i
             "d4rl_unguided": None if s0 is None else d4rl_scores(s0),
             "subgoal_in_wall_rate_unguided": None if s0 is None else
             plans_with_subgoal_in_wall(coherence.scores_coherence(s0, layout))})
+        if test_episodes and not expert:
+            res["candidates"][-1]["test"] = held_out_test(planner, cfg.env_id, val_episodes=val_episodes,
+                                                          val_seed=val_seed, episodes=test_episodes,
+                                                          seed=test_seed, progress=progress)
         if out is not None:
             write_json_atomic(out, jsonable(res))
     return res
@@ -179,6 +206,15 @@ def table(res) -> str:
         lines.append(f"{c['name']:60s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
                      f"{100 * c['subgoal_in_wall_rate']:15.0f}% {100 * c['states_in_walls']:15.0f}% {unguided:>17s} "
                      f"{' + '.join(f'{v:.0f}' for v in ts.values()):>24s}")
+    tested = [c for c in res["candidates"] if c.get("test")]
+    if tested:
+        lines += ["", "held-out test (lambda_g chosen on the validation episodes above):"]
+    for c in tested:
+        t = c["test"]
+        d = np.asarray(t["d4rl"], dtype=np.float64)
+        lines.append(f"  {c['name']:58s} {t['chosen']}: success {100 * np.mean(t['success']):.1f} % "
+                     f"(± {100 * np.std(t['success'], ddof=1) / np.sqrt(d.size):.1f}), D4RL {d.mean():.1f} ± "
+                     f"{d.std(ddof=1) / np.sqrt(d.size):.1f} on {d.size} test episodes (seeds {t['seed']}..)")
     return "\n".join(lines)
 
 
@@ -189,6 +225,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--budget", default="default", choices=["default", "full"])
     ap.add_argument("--only", nargs="+", default=None, metavar="NAME",
                     help="run only these candidates (names of CANDIDATES; needs --out, and no expert row)")
+    ap.add_argument("--test-episodes", type=int, default=0,
+                    help="also choose BHD's lambda_g on validation and score it on this many test episodes")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     candidates = CANDIDATES
@@ -203,7 +241,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     torch.set_num_threads(1)
     out = Path(a.out) if a.out else REPO_ROOT / "results" / f"recipe-{a.budget}-{a.maze}.json"
     res = run(a.maze, candidates, val_episodes=a.val_episodes, budget=a.budget, out=out,
-              expert_row=a.only is None, command="python -m chdlite.recipe " + " ".join(sys.argv[1:]))
+              expert_row=a.only is None, test_episodes=a.test_episodes,
+              command="python -m chdlite.recipe " + " ".join(sys.argv[1:]))
     print(table(res))
     print(f"\nwrote {out}")
     return 0

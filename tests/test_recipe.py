@@ -11,7 +11,7 @@ from chdlite.mechanisms import VAL_SEED
 
 def test_recipe_records_validation_scores_and_training_costs(isolated_cache, tmp_path):
     out = tmp_path / "recipe.json"
-    res = recipe.run("umaze", (("tiny", TINY),), val_episodes=2, out=out)
+    res = recipe.run("umaze", (("tiny", TINY),), val_episodes=2, out=out, test_episodes=2)
     c, expert = res["candidates"]
     # the expert row: the same LL between subgoals from the expert's rollout, which never enter a wall
     assert expert["expert_subgoals"] and not c["expert_subgoals"] and set(expert["train_seconds"]) == {"ll"}
@@ -22,7 +22,13 @@ def test_recipe_records_validation_scores_and_training_costs(isolated_cache, tmp
     # the unguided evaluation of the same candidate, on the same validation episodes
     assert len(c["success_unguided"]) == 2 and expert["success_unguided"] is None
     assert json.loads(out.read_text())["candidates"][0]["name"] == "tiny"
-    assert "tiny" in recipe.table(out)
+    assert "tiny" in recipe.table(out) and "held-out test" in recipe.table(out)
+    # the held-out test: lambda_g chosen on the validation seeds, scored on the test seeds 0..
+    t = c["test"]
+    assert "test" not in expert and t["chosen"] in t["grid"] and len(t["validation"]) == len(t["grid"])
+    assert t["seed"] == 0 and len(t["success"]) == len(t["d4rl"]) == len(t["start_cells"]) == 2
+    with pytest.raises(ValueError, match="overlap"):
+        recipe.run("umaze", (("tiny", TINY),), val_episodes=2, test_episodes=2, test_seed=VAL_SEED - 1)
 
 
 def test_large_hl_recipe_changes_only_the_hl_and_the_search_starts_from_the_shared_recipe():

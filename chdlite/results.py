@@ -128,11 +128,25 @@ def git_state(root: Path = REPO_ROOT) -> Tuple[Optional[str], Optional[bool]]:
     return commit, any(not p.strip('"').startswith("results/") for p in changed)
 
 
+def cpu_model() -> Optional[str]:
+    """The CPU's model name from /proc/cpuinfo (Linux), else None. ``platform.processor()`` is
+    often empty on Linux, and two hosts with the same platform string can train at different
+    speeds: the model name tells their timings apart."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip() or None
+    except OSError:
+        pass
+    return None
+
+
 def machine_info() -> dict:
     import torch
 
     return {"platform": platform.platform(), "machine": platform.machine(),
-            "processor": platform.processor(), "python": platform.python_version(),
+            "processor": platform.processor(), "cpu_model": cpu_model(), "python": platform.python_version(),
             "cpu_count": os.cpu_count(), "torch": torch.__version__, "numpy": np.__version__,
             "cuda": torch.cuda.is_available()}
 

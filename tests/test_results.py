@@ -289,6 +289,9 @@ def test_main_writes_the_file_and_prints_the_table(tmp_path, monkeypatch, capsys
     assert res["commit"] is None or len(res["commit"]) == 40
     assert res["dirty"] in (None, True, False) and res["torch_threads"] >= 1
     assert res["machine"]["python"] and res["wall_seconds"] >= 0
+    # the CPU's model name where the OS gives one: same-platform hosts can train at different speeds
+    assert "cpu_model" in res["machine"]
+    assert res["machine"]["cpu_model"] is None or isinstance(res["machine"]["cpu_model"], str)
     assert [r["method"] for r in res["runs"]] == ["diffuser", "bhd", "chd"]
     printed = capsys.readouterr().out
     assert "umaze / maze2d" in printed and "chd - diffuser" in printed and str(out) in printed

@@ -497,10 +497,11 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
 # The HL fields a maze's default-budget config sets on top of the shared CPU recipe. On the Large
 # maze that recipe's HL puts a subgoal inside a wall in nearly every plan; this one, the best of
 # the candidates `python -m chdlite.recipe --maze large` measured (results/recipe-default-large.json),
-# trains about 49 minutes on one thread (as recorded there, on a busy machine), five times the
-# ten minutes a default-budget model is meant to take, and still misses the goal in about a fifth of
-# the validation episodes. Only the HL's key changes: the LL and the classifiers are the
-# shared recipe's.
+# trains about 49 minutes on one thread (as recorded there, on a busy machine; the same network
+# and steps took 87 on a later host), five times the ten minutes a default-budget model is meant
+# to take, and still misses the goal in about a fifth of the validation episodes. Decaying its
+# learning rate (hl_lr_schedule="cosine", a later row of the search) did not help. Only the HL's
+# key changes: the LL and the classifiers are the shared recipe's.
 HL_RECIPES = {"large": {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000}}
 
 

@@ -245,9 +245,9 @@ class HierConfig:
     ``cls_batch_size``, ``lr``, ``lr_warmup``, ``train_steps`` (HL and LL each),
     ``hl_lr`` / ``hl_train_steps`` (the HL's own learning rate and steps where they differ from
     ``lr`` / ``train_steps``: the Large maze's HL needs more than its LL, ``chdlite.recipe``),
-    ``hl_lr_schedule`` (the HL's learning-rate schedule, ``training.lr_at``: ``"constant"``, the
-    paper's and Diffuser's, or ``"cosine"`` decay to 0 over its steps, a candidate of
-    ``chdlite.recipe``),
+    ``hl_lr_schedule`` (the HL's learning-rate schedule, ``training.lr_at``: ``"constant"``, what
+    every registered recipe uses (the paper names no schedule), or ``"cosine"`` decay to 0 over
+    its steps, a candidate of ``chdlite.recipe``),
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
     ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts; the
     paper's appendices disagree. ``"goal"``, the default: a segment's steps before the plan's

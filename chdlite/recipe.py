@@ -56,6 +56,14 @@ CANDIDATES = (
     # cost; the constant rate leaves the last iterates (and their EMA) noisy
     ("HL: width 64, lr 3e-3 cosine decay, batch 256, 12000 steps",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "hl_lr_schedule": "cosine"}),
+    # the validation curve of the width-64 rows still rises from 6000 to 12000 steps: twice the
+    # steps again, at twice the cost
+    ("HL: width 64, lr 3e-3, batch 256, 24000 steps",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 24000}),
+    # the registered recipe on twice the demonstrations (D4RL's Large dataset has 4M steps, ours
+    # 200k): the data enters every key, so the LL and the classifier retrain too
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k demonstration steps",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "data": {"n_steps": 400000}}),
 )
 
 

@@ -247,7 +247,9 @@ class HierConfig:
     ``lr`` / ``train_steps``: the Large maze's HL needs more than its LL, ``chdlite.recipe``),
     ``hl_lr_schedule`` (the HL's learning-rate schedule, ``training.lr_at``: ``"constant"``, what
     every registered recipe uses (the paper names no schedule), or ``"cosine"`` decay to 0 over
-    its steps, a candidate of ``chdlite.recipe``),
+    its steps, a candidate of ``chdlite.recipe``), ``hl_ema_decay`` (the decay of the HL's
+    weight average, where it differs from ``ema_decay``: a decay d averages over about
+    1 / (1 - d) steps, and Diffuser's EMA, 0.995 applied every 10 steps, over about 2000),
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
     ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts; the
     paper's appendices disagree. ``"goal"``, the default: a segment's steps before the plan's
@@ -299,6 +301,7 @@ class HierConfig:
     hl_lr: Optional[float] = _model(None, key=(HL,), derived=True)        # None: ``lr``
     hl_train_steps: Optional[int] = _model(None, key=(HL,), derived=True)  # None: ``train_steps``
     hl_lr_schedule: str = _model("constant", key=(HL,), derived=True)     # "constant" | "cosine"
+    hl_ema_decay: Optional[float] = _model(None, key=(HL,), derived=True)  # None: ``ema_decay``
     cls_train_steps: int = _model(2000, key=(CLS,), as_="train_steps")
     snapshot_every: int = _model(0, key=(HL, LL))      # keep HL / LL EMA snapshots (learning curves)
     ema_decay: float = _model(0.995)
@@ -351,6 +354,8 @@ class HierConfig:
             raise ValueError(f"hl_train_steps must be a positive integer or None, got {self.hl_train_steps!r}")
         if self.hl_lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"hl_lr_schedule must be one of {LR_SCHEDULES}, got {self.hl_lr_schedule!r}")
+        if self.hl_ema_decay is not None and not 0.0 <= self.hl_ema_decay < 1.0:
+            raise ValueError(f"hl_ema_decay must be in [0, 1) or None, got {self.hl_ema_decay!r}")
         if not 0.0 <= self.cls_mismatch < 1.0:
             raise ValueError(f"cls_mismatch must be in [0, 1), got {self.cls_mismatch}")
         if self.cls_mismatch > 0 and self.segment_reward != "subgoal":
@@ -394,6 +399,11 @@ class HierConfig:
                 self.train_steps if self.hl_train_steps is None else self.hl_train_steps)
 
     @property
+    def hl_ema(self) -> float:
+        """The EMA decay of the HL's weights (``hl_ema_decay``, else the shared ``ema_decay``)."""
+        return self.ema_decay if self.hl_ema_decay is None else self.hl_ema_decay
+
+    @property
     def ll_input(self) -> str:
         """What the trained LL reads: ``"inpaint"`` (BHD's LL, also CHD's ``"hl_x0"``: the clean
         pair inpainted in training), ``"cond"`` or ``"cond+inpaint"`` (CHD's noisy pair)."""
@@ -417,7 +427,7 @@ class HierConfig:
             # schedule enters only when it is not the constant one the older models were trained with
             lr, steps = self.hl_optimisation
             sched = {} if self.hl_lr_schedule == "constant" else {"lr_schedule": self.hl_lr_schedule}
-            return {"lr": lr, "train_steps": steps, **sched, **sc}
+            return {"lr": lr, "train_steps": steps, "ema_decay": self.hl_ema, **sched, **sc}
         if component == CLS:
             # the HL classifier always regresses the window's return (steps before the goal)
             out = {"mode": mode, "goal_input": bool(self.cls_goal_input) and mode == "segment"}

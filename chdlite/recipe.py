@@ -56,10 +56,10 @@ CANDIDATES = (
     # cost; the constant rate leaves the last iterates (and their EMA) noisy
     ("HL: width 64, lr 3e-3 cosine decay, batch 256, 12000 steps",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "hl_lr_schedule": "cosine"}),
-    # the validation curve of the width-64 rows still rises from 6000 to 12000 steps: twice the
-    # steps again, at twice the cost
-    ("HL: width 64, lr 3e-3, batch 256, 24000 steps",
-     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 24000}),
+    # the registered recipe with its weights averaged over ~2000 steps instead of ~200
+    # (Diffuser's EMA, 0.995 every 10 steps, averages over ~2000): the same cost
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps, EMA decay 0.9995",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "hl_ema_decay": 0.9995}),
     # the registered recipe on twice the demonstrations (D4RL's Large dataset has 4M steps, ours
     # 200k): the data enters every key, so the LL and the classifier retrain too
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k demonstration steps",

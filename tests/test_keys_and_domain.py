@@ -28,6 +28,8 @@ def _other_value(cfg, name):
                "hl_lr_schedule": "cosine" if v == "constant" else "constant"}
     if name == "data":
         return dataclasses.replace(v, seed=v.seed + 1)
+    if name == "hl_ema_decay":                        # None means "the shared value"
+        return 0.999 if v is None else None
     if name in ("hl_lr", "hl_train_steps"):           # None means "the shared value"
         shared = cfg.lr if name == "hl_lr" else cfg.train_steps
         return None if v is not None else shared * 3
@@ -98,8 +100,13 @@ def test_hl_lr_and_steps_replace_the_shared_ones_in_the_hl_key_only():
     cos = dataclasses.replace(cfg, hl_lr_schedule="cosine")
     assert cos.key("hl") != cfg.key("hl") and "lr_schedule" not in cfg.key("hl")
     assert cos.key("ll") == cfg.key("ll") and cos.key("classifier", "hl") == cfg.key("classifier", "hl")
+    # the HL's own EMA decay: equal to the shared one, the same model; another, another HL only
+    assert dataclasses.replace(cfg, hl_ema_decay=cfg.ema_decay).key("hl") == cfg.key("hl")
+    slow = dataclasses.replace(cfg, hl_ema_decay=0.9995)
+    assert slow.key("hl")["ema_decay"] == 0.9995 and slow.hl_ema == 0.9995 and cfg.hl_ema == cfg.ema_decay
+    assert slow.key("ll") == cfg.key("ll") and slow.key("classifier", "hl") == cfg.key("classifier", "hl")
     for bad in ({"hl_lr": 0.0}, {"hl_lr": float("nan")}, {"hl_train_steps": 0}, {"hl_train_steps": 2.5},
-                {"hl_lr_schedule": "linear"}):
+                {"hl_lr_schedule": "linear"}, {"hl_ema_decay": 1.0}, {"hl_ema_decay": -0.1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             dataclasses.replace(cfg, **bad)
 

@@ -105,7 +105,7 @@ def _train_hl(cfg: HierConfig, progress: bool) -> dict:
         return {"loss_g": d.training_loss(f, g0, generator=g, condition=cond)}
 
     lr, steps = cfg.hl_optimisation
-    res = fit({"hl": hl}, loss_fn, steps=steps, lr=lr, generator=gen, ema_decay=cfg.ema_decay,
+    res = fit({"hl": hl}, loss_fn, steps=steps, lr=lr, generator=gen, ema_decay=cfg.hl_ema,
               desc=f"train {cfg.name} HL", progress=progress, lr_warmup=cfg.lr_warmup,
               lr_schedule=cfg.hl_lr_schedule, snapshot_every=cfg.snapshot_every)
     return res.checkpoint_parts(hd.normalizer)

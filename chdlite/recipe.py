@@ -201,17 +201,18 @@ def load(maze: str, budget: str = "default", folder: Optional[Path] = None) -> O
 def table(res) -> str:
     if isinstance(res, (str, Path)):
         res = json.loads(Path(res).read_text(encoding="utf-8"))
+    w = max([60] + [len(c["name"]) for c in res["candidates"]])      # the name column fits the longest
     lines = [f"BHD on {res['maze']}, {res['val_episodes']} validation episodes (seeds {res['val_seed']}..), "
              f"commit {str(res.get('commit'))[:10]}"
              + "".join(f"; {q['file']} at {str(q['commit'])[:10]}" for q in res.get("parts", [])),
-             f"{'candidate':60s} {'success':>8s} {'D4RL':>14s} {'subgoal in wall':>16s} {'states in walls':>16s} "
+             f"{'candidate':{w}s} {'success':>8s} {'D4RL':>14s} {'subgoal in wall':>16s} {'states in walls':>16s} "
              f"{'unguided success':>17s} {'train s (HL + LL + cls)':>24s}"]
     for c in res["candidates"]:
         d = np.asarray(c["d4rl"], dtype=np.float64)
         ts = c["train_seconds"]
         su = c.get("success_unguided")
         unguided = "" if su is None else f"{100 * np.mean(su):.0f}%"
-        lines.append(f"{c['name']:60s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
+        lines.append(f"{c['name']:{w}s} {100 * np.mean(c['success']):7.0f}% {d.mean():7.1f} ± {d.std(ddof=1) / np.sqrt(d.size):4.1f} "
                      f"{100 * c['subgoal_in_wall_rate']:15.0f}% {100 * c['states_in_walls']:15.0f}% {unguided:>17s} "
                      f"{' + '.join(f'{v:.0f}' for v in ts.values()):>24s}")
     tested = [c for c in res["candidates"] if c.get("test")]
@@ -220,7 +221,7 @@ def table(res) -> str:
     for c in tested:
         t = c["test"]
         d = np.asarray(t["d4rl"], dtype=np.float64)
-        lines.append(f"  {c['name']:58s} {t['chosen']}: success {100 * np.mean(t['success']):.1f} % "
+        lines.append(f"  {c['name']:{w - 2}s} {t['chosen']}: success {100 * np.mean(t['success']):.1f} % "
                      f"(± {100 * np.std(t['success'], ddof=1) / np.sqrt(d.size):.1f}), D4RL {d.mean():.1f} ± "
                      f"{d.std(ddof=1) / np.sqrt(d.size):.1f} on {d.size} test episodes (seeds {t['seed']}..)")
     return "\n".join(lines)

@@ -17,12 +17,15 @@ from chdlite.planners.base import Plan, Planner  # noqa: F401
 __version__ = "0.1.0"
 
 _TRAINERS = {}
+_JOBS = {}           # kind -> training_jobs(cfg, retrain): the models a config still needs
 
 
 def _trainer(kind: str):
     if not _TRAINERS:
-        from chdlite.planners import bhd, chd, diffuser, jdm
+        from chdlite.planners import bhd, chd, diffuser, hierarchy, jdm
         _TRAINERS.update(diffuser=diffuser.train, jdm=jdm.train, bhd=bhd.train, chd=chd.train)
+        _JOBS.update(diffuser=diffuser.training_jobs, jdm=jdm.training_jobs, bhd=hierarchy.training_jobs,
+                     chd=hierarchy.training_jobs)
     if kind not in _TRAINERS:
         raise ValueError(f"no planner of kind {kind!r}; known kinds: {sorted(_TRAINERS)}")
     return _TRAINERS[kind]
@@ -37,3 +40,20 @@ def register_trainer(kind: str, train_fn):
 def train(cfg, retrain: bool = False, progress: bool = True):
     """Train the planner a config describes, or load the cached model of the same config."""
     return _trainer(cfg.kind)(cfg, retrain=retrain, progress=progress)
+
+
+def train_many(cfgs, retrain: bool = False, progress: bool = True) -> list:
+    """:func:`train` of each config, in order. With ``$CHDLITE_TRAIN_PROCESSES`` above 1 the
+    models they miss from the cache (a model two configs share counts once) first train side by
+    side in child processes (:mod:`chdlite.workers`); a kind without jobs trains here, in turn."""
+    from chdlite import workers
+    cfgs = list(cfgs)
+    jobs = {}
+    for c in cfgs:
+        _trainer(c.kind)
+        for j in _JOBS.get(c.kind, lambda cfg, retrain: [])(c, retrain):
+            jobs.setdefault(j.path, j)
+    if len(jobs) > 1 and workers.train_processes() > 1:
+        workers.run_jobs(list(jobs.values()), progress)
+        retrain = False                          # just trained: load them
+    return [train(c, retrain=retrain, progress=progress) for c in cfgs]

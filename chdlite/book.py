@@ -8,6 +8,9 @@ What it sets, and prints when imported:
 * one torch thread for planning (``torch.set_num_threads(1)``): two OpenMP threads on a busy
   2-core machine can run many times slower than one. Training picks its own count
   (``chdlite.training.train_threads``);
+* up to three training processes (``$CHDLITE_TRAIN_PROCESSES``, kept if already set, else
+  min(3, cores)): the models a chapter misses from a cold cache train side by side, one thread
+  each (``chdlite.workers``), which on two cores takes less time than one after the other;
 * ``BUDGET``: the config budget (``$CHDLITE_BUDGET``, else "default", ``configs.resolve_budget``);
 * ``REPO``: the repository folder (where ``results/`` lies; chdlite is installed editable);
 * ``CHAPTER_START``: the clock each chapter's last cell reads to print its running time;
@@ -20,6 +23,7 @@ A chapter imports what only it uses in the same cell, after this line.
 import importlib.util
 import json
 import math
+import os
 import pathlib
 import time
 
@@ -33,11 +37,13 @@ from chdlite import data as data_lib
 from chdlite.envs import get_layout
 from chdlite.evaluation import evaluate
 from chdlite.plotting import draw_maze
+from chdlite.workers import TRAIN_PROCESSES_ENV, train_processes
 
 __all__ = ["json", "math", "pathlib", "time", "plt", "np", "torch", "chdlite", "configs", "diagrams",
            "data_lib", "get_layout", "evaluate", "draw_maze", "BUDGET", "REPO", "CHAPTER_START", "load_solutions"]
 
 torch.set_num_threads(1)
+os.environ.setdefault(TRAIN_PROCESSES_ENV, str(max(1, min(3, os.cpu_count() or 1))))
 np.set_printoptions(precision=3, suppress=True)
 BUDGET = configs.resolve_budget()
 REPO = pathlib.Path(chdlite.__file__).resolve().parent.parent
@@ -57,4 +63,4 @@ def load_solutions():
 
 
 print(f"chdlite.book: budget {BUDGET!r}, cache {chdlite.cache.cache_dir()}, torch threads "
-      f"{torch.get_num_threads()}, repository {REPO}")
+      f"{torch.get_num_threads()}, training processes {train_processes()}, repository {REPO}")

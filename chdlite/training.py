@@ -45,15 +45,21 @@ def train_threads() -> int:
     thread team that shares its cores with another busy process can run several times slower
     than one thread). The count may change the order of float sums, so checkpoints trained with
     different counts can differ in the last bits."""
-    raw = os.environ.get(TRAIN_THREADS_ENV)
+    return positive_int_env(TRAIN_THREADS_ENV, max(1, min(2, os.cpu_count() or 1)))
+
+
+def positive_int_env(name: str, default: int) -> int:
+    """The positive integer in environment variable ``name``; ``default`` if unset or empty.
+    Anything else raises ``ValueError`` naming the variable."""
+    raw = os.environ.get(name)
     if raw is None or raw == "":
-        return max(1, min(2, os.cpu_count() or 1))
+        return default
     try:
         n = int(raw)
     except ValueError:
         n = 0
     if n < 1:
-        raise ValueError(f"{TRAIN_THREADS_ENV} must be a positive integer, got {raw!r}")
+        raise ValueError(f"{name} must be a positive integer, got {raw!r}")
     return n
 
 

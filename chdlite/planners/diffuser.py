@@ -12,6 +12,7 @@ is inpainted and the start and goal states reach the network only as its cond ve
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import Callable, Optional
 
 import torch
@@ -23,7 +24,8 @@ from chdlite.domain import MAZE, for_config, layout_for, transitions
 from chdlite.guidance import Inpaint, ValueGuide
 from chdlite.nets import TemporalUnet
 from chdlite.self_conditioning import SelfConditionedChain, training_denoiser
-from chdlite.training import cached, fit, seed_everything
+from chdlite.training import cached, checkpoint_path, fit, seed_everything
+from chdlite.workers import missing
 
 
 def build(cfg: DiffuserConfig):
@@ -204,3 +206,9 @@ def train(cfg: DiffuserConfig, retrain: bool = False, progress: bool = True) -> 
     """Train (or load from the cache) a Diffuser planner for ``cfg``."""
     payload = cached("diffuser", cfg, lambda: _train(cfg, progress), retrain=retrain)
     return DiffuserPlanner.from_checkpoint(cfg, payload)
+
+
+def training_jobs(cfg: DiffuserConfig, retrain: bool = False) -> list:
+    """The model of ``cfg`` as a :class:`~chdlite.workers.Job` if it is not cached yet (or
+    ``retrain``), for :func:`chdlite.train_many`."""
+    return missing(cfg.name, checkpoint_path("diffuser", cfg), partial(train, cfg, retrain), partial(flat_data, cfg), retrain)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import partial
 from typing import Callable, Dict, Optional, Tuple
 
 import torch
@@ -28,7 +29,8 @@ from chdlite.hierarchical_data import (MAZE, hier_data, inpainting_ll_batch, noi
                                        plan_endpoint_condition, subgoal_pairs)
 from chdlite.nets import TemporalUnet
 from chdlite.self_conditioning import SelfConditionedChain, training_denoiser
-from chdlite.training import cached, fit, seed_everything
+from chdlite.training import cached, checkpoint_path, fit, seed_everything
+from chdlite.workers import missing, run_jobs, train_processes
 
 Tensor = torch.Tensor
 
@@ -139,15 +141,47 @@ def train_hl(cfg: HierConfig, retrain: bool = False, progress: bool = True) -> d
     return cached("hier-hl", cfg.key("hl"), lambda: _train_hl(cfg, progress), retrain=retrain)
 
 
+def _ll_kind(cfg: HierConfig) -> str:
+    return "bhd-ll" if cfg.ll_input == "inpaint" else "chd-ll"
+
+
 def train_ll(cfg: HierConfig, retrain: bool = False, progress: bool = True) -> dict:
     """The cached LL checkpoint payload (key ``cfg.key("ll")``): ``bhd-ll`` for the inpainting LL
     (BHD's, and CHD's ``"hl_x0"``: one checkpoint), ``chd-ll`` for the noisy-pair LLs."""
-    kind = "bhd-ll" if cfg.ll_input == "inpaint" else "chd-ll"
-    return cached(kind, cfg.key("ll"), lambda: _train_ll(cfg, progress), retrain=retrain)
+    return cached(_ll_kind(cfg), cfg.key("ll"), lambda: _train_ll(cfg, progress), retrain=retrain)
+
+
+def _train_component(cfg: HierConfig, component: str, retrain: bool) -> None:
+    """Train one component into the cache (what a :class:`~chdlite.workers.Job` of
+    :func:`training_jobs` runs in its child process)."""
+    if component == "hl":
+        train_hl(cfg, retrain)
+    elif component == "ll":
+        train_ll(cfg, retrain)
+    else:
+        train_classifier(cfg, retrain=retrain)
+
+
+def training_jobs(cfg: HierConfig, retrain: bool = False) -> list:
+    """The components of ``cfg`` that are not in the cache yet (all of them with ``retrain``), as
+    :class:`~chdlite.workers.Job` s, the LL first: its segments make it the slowest to train, so
+    it starts first when there are more jobs than processes."""
+    parts = [("ll", _ll_kind(cfg), cfg.key("ll")), ("hl", "hier-hl", cfg.key("hl"))]
+    if cfg.classifier_key() is not None:
+        parts.append((f"classifier-{cfg.classifier}", "hier-classifier", cfg.classifier_key()))
+    return [job for name, kind, key in parts
+            for job in missing(f"{cfg.name} {name}", checkpoint_path(kind, key),
+                               partial(_train_component, cfg, name, retrain), partial(hier_data, cfg), retrain)]
 
 
 def load_payloads(cfg: HierConfig, retrain: bool = False, progress: bool = True) -> dict:
-    """The HL, LL and classifier payloads of a config (each trained only if not cached)."""
+    """The HL, LL and classifier payloads of a config (each trained only if not cached). With
+    ``$CHDLITE_TRAIN_PROCESSES`` above 1 the missing ones train side by side in child processes
+    (:mod:`chdlite.workers`) before they are loaded."""
+    jobs = training_jobs(cfg, retrain)
+    if len(jobs) > 1 and train_processes() > 1:
+        run_jobs(jobs, progress)
+        retrain = False                      # just trained: load them
     payloads = {"hl": train_hl(cfg, retrain, progress), "ll": train_ll(cfg, retrain, progress)}
     if cfg.classifier != "none":
         payloads[f"classifier-{cfg.classifier}"] = train_classifier(cfg, retrain=retrain, progress=progress)

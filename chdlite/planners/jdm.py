@@ -13,6 +13,7 @@ chain carries nothing the LL chain does not already hold.
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import Optional
 
 import numpy as np
@@ -26,7 +27,8 @@ from chdlite.hierarchical_data import subgoal_condition
 from chdlite.nets import MLPDenoiser, TemporalUnet
 from chdlite.planners.base import Plan
 from chdlite.planners.diffuser import endpoint_condition, training_data
-from chdlite.training import cached, fit, seed_everything
+from chdlite.training import cached, checkpoint_path, fit, seed_everything
+from chdlite.workers import missing
 
 
 def subgoal_indices(horizon: int, n_subgoals: int) -> np.ndarray:
@@ -123,3 +125,9 @@ def train(cfg: JDMConfig, retrain: bool = False, progress: bool = True) -> JDMPl
     """Train (or load from the cache) the joint diffusion model of ``cfg``."""
     payload = cached("jdm", cfg, lambda: _train(cfg, progress), retrain=retrain)
     return JDMPlanner.from_checkpoint(cfg, payload)
+
+
+def training_jobs(cfg: JDMConfig, retrain: bool = False) -> list:
+    """The model of ``cfg`` as a :class:`~chdlite.workers.Job` if it is not cached yet (or
+    ``retrain``), for :func:`chdlite.train_many`."""
+    return missing(cfg.name, checkpoint_path("jdm", cfg), partial(train, cfg, retrain), partial(training_data, cfg), retrain)

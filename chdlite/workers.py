@@ -1,0 +1,141 @@
+"""Training several models at once, each in its own process with one torch thread.
+
+One training step of the book's small networks gains little from a second intra-op thread (the
+step is a chain of small convolutions, and two threads mostly wait for each other), so on a
+machine with two cores two models trained side by side, one thread each, finish sooner than
+the same two trained one after the other with two threads each. A hierarchy has three
+independent models (the HL, the LL and a classifier: Algorithm 1 trains each on its own loss),
+which makes it the natural case.
+
+* :class:`Job` is one model to train: a name, the checkpoint it writes, and a picklable
+  callable that trains it into the cache (:func:`chdlite.training.cached`).
+* :func:`run_jobs` runs jobs in up to :func:`train_processes` child processes
+  (``python -m chdlite.workers JOB``) with ``CHDLITE_TRAIN_THREADS=1``, longest first as the
+  caller orders them, and checks that each wrote its checkpoint; a failed child raises
+  :class:`TrainingJobError` with the end of its log. With one process it runs them in this
+  process instead, one after the other, exactly as :func:`chdlite.train` would.
+* ``$CHDLITE_TRAIN_PROCESSES`` sets the count; unset means 1 (off), so commands that already run
+  side by side are not multiplied. ``chdlite.book`` turns it on for the chapters.
+
+A child trains with one thread, the in-process path with :func:`~chdlite.training.train_threads`;
+thread counts can change the order of float sums, so the two paths may differ in the last bits.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, List, Optional
+
+from chdlite.cache import cache_dir
+from chdlite.training import TRAIN_THREADS_ENV, positive_int_env
+
+TRAIN_PROCESSES_ENV = "CHDLITE_TRAIN_PROCESSES"
+_PACKAGE_PARENT = str(Path(__file__).resolve().parent.parent)
+
+
+class TrainingJobError(RuntimeError):
+    """A training job's child process failed or did not write its checkpoint."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One model to train into the cache: ``train()`` must write ``path`` (a checkpoint).
+    ``prepare()``, if given, runs in the calling process before any child starts (building the
+    cached demonstrations once, so that two children never generate the same file)."""
+
+    name: str
+    path: Path
+    train: Callable[[], object]
+    prepare: Optional[Callable[[], object]] = None
+
+
+def train_processes() -> int:
+    """Child processes for :func:`run_jobs`: ``$CHDLITE_TRAIN_PROCESSES``, else 1."""
+    return positive_int_env(TRAIN_PROCESSES_ENV, 1)
+
+
+def missing(name: str, path: Path, train: Callable[[], object], prepare=None, retrain: bool = False) -> List[Job]:
+    """``[Job(...)]`` if the checkpoint at ``path`` does not exist yet (or ``retrain``), else ``[]``."""
+    return [Job(name, path, train, prepare)] if retrain or not path.exists() else []
+
+
+def _tail(path: Path, n: int = 2000) -> str:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return "(no log)"
+    # a progress bar rewrites its line with carriage returns: keep the last state of each line
+    lines = [line.rsplit("\r", 1)[-1] for line in text.splitlines()]
+    return "\n".join(lines)[-n:]
+
+
+def run_jobs(jobs: Iterable[Job], progress: bool = True) -> None:
+    """Run every job once: in child processes (``train_processes() > 1`` and more than one job)
+    or here, in order. Returns when all checkpoints exist; raises :class:`TrainingJobError`
+    (and stops the other children) if a child fails."""
+    jobs = list(jobs)
+    paths = [j.path for j in jobs]
+    if len(set(paths)) != len(paths):
+        raise ValueError(f"two jobs write the same checkpoint: {[str(p) for p in paths]}")
+    width = max(len(j.name) for j in jobs) if jobs else 0
+    procs = min(train_processes(), len(jobs))
+    if procs <= 1:
+        for j in jobs:
+            j.train()
+        return
+    for j in jobs:
+        if j.prepare is not None:
+            j.prepare()
+    logs = cache_dir() / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, **{TRAIN_THREADS_ENV: "1", "OMP_NUM_THREADS": "1", "CHDLITE_CACHE": str(cache_dir())})
+    env["PYTHONPATH"] = os.pathsep.join([_PACKAGE_PARENT] + [p for p in [env.get("PYTHONPATH")] if p])
+    if progress:
+        print(f"training {len(jobs)} models in {procs} processes, one torch thread each (logs: {logs}):",
+              flush=True)
+    waiting, running = list(enumerate(jobs)), {}
+    with tempfile.TemporaryDirectory(prefix="chdlite-jobs-") as tmp:
+        try:
+            while waiting or running:
+                while waiting and len(running) < procs:
+                    k, j = waiting.pop(0)
+                    spec = Path(tmp) / f"job{k}.pkl"
+                    spec.write_bytes(pickle.dumps(j.train))
+                    log = logs / f"{j.path.stem}.log"
+                    with open(log, "w") as fh:
+                        p = subprocess.Popen([sys.executable, "-m", "chdlite.workers", str(spec)], env=env,
+                                             stdout=fh, stderr=subprocess.STDOUT)
+                    running[p] = (j, log, time.perf_counter())
+                time.sleep(0.2)
+                for p in [p for p in running if p.poll() is not None]:
+                    j, log, t0 = running.pop(p)
+                    if p.returncode != 0 or not j.path.exists():
+                        why = f"exit code {p.returncode}" if p.returncode else f"no checkpoint at {j.path}"
+                        raise TrainingJobError(f"training job {j.name!r} failed ({why}); the end of {log}:\n"
+                                               + _tail(log))
+                    if progress:
+                        print(f"  {j.name:{width}s} {j.path.name:36s} trained in {time.perf_counter() - t0:4.0f} s",
+                              flush=True)
+        finally:
+            for p in running:
+                p.kill()
+                p.wait()
+
+
+def _main(argv: List[str]) -> int:
+    if len(argv) != 1:
+        print("usage: python -m chdlite.workers JOB.pkl (written by chdlite.workers.run_jobs)", file=sys.stderr)
+        return 2
+    train = pickle.loads(Path(argv[0]).read_bytes())
+    train()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

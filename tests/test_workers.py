@@ -1,0 +1,90 @@
+"""chdlite.workers: a config's missing models trained side by side in child processes."""
+from functools import partial
+
+import pytest
+import torch
+
+import chdlite
+from chdlite import configs, workers
+from conftest import TINY_HIER
+
+TINY_FLAT = dict(train_steps=6, n_diffusion_steps=4, horizon=16, dim=8, dim_mults=(1, 2), batch_size=4,
+                 snapshot_every=0, data=dict(n_steps=3000))
+
+
+def tiny_configs():
+    return [configs.get("chd-umaze", **TINY_HIER), configs.get("bhd-umaze", **TINY_HIER),
+            configs.get("diffuser-umaze", **TINY_FLAT)]
+
+
+def ema_weights(planners) -> dict:
+    chd, bhd, flat = planners
+    out = {f"{p.cfg.kind} {k}": v["ema"] for p in (chd, bhd) for k, v in p.payloads.items() if v is not None}
+    out["diffuser"] = flat.checkpoint["ema"]
+    return out
+
+
+def same(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    return torch.equal(a, b)
+
+
+def test_child_processes_train_what_the_calling_process_would(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CHDLITE_TRAIN_THREADS", "1")
+    monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "1")
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "here"))
+    here = ema_weights(chdlite.train_many(tiny_configs(), progress=False))
+    assert not (tmp_path / "here" / "logs").exists()          # one process: nothing was spawned
+
+    monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "2")
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "children"))
+    capsys.readouterr()
+    children = ema_weights(chdlite.train_many(tiny_configs(), progress=True))
+    said = capsys.readouterr().out
+    # BHD and CHD share the HL and the LL: six models, each trained once, in children
+    assert "training 5 models in 2 processes" in said, said
+    done = [line.split()[0] for line in said.splitlines() if line.endswith(" s") and "trained in" in line]
+    assert sorted(done) == ["bhd-umaze"] + ["chd-umaze"] * 3 + ["diffuser-umaze"], said
+    assert len(list((tmp_path / "children" / "logs").glob("*.log"))) == 5
+    assert same(here, children)
+
+    # all cached now: another call starts nothing
+    capsys.readouterr()
+    chdlite.train_many(tiny_configs(), progress=True)
+    assert "training " not in capsys.readouterr().out
+
+
+def test_train_of_one_hierarchy_uses_the_children_too(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CHDLITE_TRAIN_THREADS", "1")
+    monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "3")
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    planner = chdlite.train(configs.get("bhd-umaze", **TINY_HIER), progress=True)
+    assert "in 3 processes" in capsys.readouterr().out
+    assert set(planner.payloads) == {"hl", "ll", "classifier-hl"}
+    # the children wrote every checkpoint; this process only loaded them
+    assert all(p["from_cache"] for p in planner.payloads.values())
+
+
+def test_a_failed_child_names_its_job_and_shows_its_log(tmp_path, monkeypatch):
+    monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "2")
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    jobs = [workers.Job("broken", tmp_path / "a.pt", partial(configs.get, "no-such-config")),
+            workers.Job("silent", tmp_path / "b.pt", partial(int, "3"))]
+    with pytest.raises(workers.TrainingJobError) as err:
+        workers.run_jobs(jobs, progress=False)
+    msg = str(err.value)
+    assert ("'broken' failed (exit code 1)" in msg and "no-such-config" in msg) or \
+           ("'silent' failed (no checkpoint at" in msg)
+
+
+def test_bad_settings_are_refused(tmp_path, monkeypatch):
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, bad)
+        with pytest.raises(ValueError, match="CHDLITE_TRAIN_PROCESSES must be a positive integer"):
+            workers.train_processes()
+    monkeypatch.delenv(workers.TRAIN_PROCESSES_ENV)
+    assert workers.train_processes() == 1
+    job = workers.Job("a", tmp_path / "x.pt", partial(int, "1"))
+    with pytest.raises(ValueError, match="two jobs write the same checkpoint"):
+        workers.run_jobs([job, workers.Job("b", tmp_path / "x.pt", partial(int, "2"))])

@@ -1,9 +1,9 @@
 """Training several models at once, each in its own process with one torch thread.
 
-One training step of the book's small networks gains little from a second intra-op thread (the
-step is a chain of small convolutions, and two threads mostly wait for each other), so on a
-machine with two cores two models trained side by side, one thread each, finish sooner than
-the same two trained one after the other with two threads each. A hierarchy has three
+A second intra-op thread speeds one training step of the book's small networks up far less than
+twofold (the step is a chain of small convolutions, and two threads spend much of it waiting for
+each other), so on a machine with two cores two models trained side by side, one thread each,
+finish sooner than the same two trained one after the other with two threads each. A hierarchy has three
 independent models (the HL, the LL and a classifier: Algorithm 1 trains each on its own loss),
 which makes it the natural case.
 

@@ -39,31 +39,24 @@ def test_child_processes_train_what_the_calling_process_would(tmp_path, monkeypa
 
     monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "2")
     monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "children"))
+    # chdlite.train of one hierarchy: its three models in children, then loaded here
     capsys.readouterr()
+    bhd = chdlite.train(tiny_configs()[1], progress=True)
+    said = capsys.readouterr().out
+    assert "training 3 models in 2 processes" in said, said
+    assert all(p["from_cache"] for p in bhd.payloads.values())
+    # train_many: BHD and CHD share the HL and the LL, which are cached now, so two models remain
     children = ema_weights(chdlite.train_many(tiny_configs(), progress=True))
     said = capsys.readouterr().out
-    # BHD and CHD share the HL and the LL: six models, each trained once, in children
-    assert "training 5 models in 2 processes" in said, said
+    assert "training 2 models in 2 processes" in said, said
     done = [line.split()[0] for line in said.splitlines() if line.endswith(" s") and "trained in" in line]
-    assert sorted(done) == ["bhd-umaze"] + ["chd-umaze"] * 3 + ["diffuser-umaze"], said
+    assert sorted(done) == ["chd-umaze", "diffuser-umaze"], said
     assert len(list((tmp_path / "children" / "logs").glob("*.log"))) == 5
     assert same(here, children)
 
     # all cached now: another call starts nothing
-    capsys.readouterr()
     chdlite.train_many(tiny_configs(), progress=True)
     assert "training " not in capsys.readouterr().out
-
-
-def test_train_of_one_hierarchy_uses_the_children_too(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("CHDLITE_TRAIN_THREADS", "1")
-    monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "3")
-    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
-    planner = chdlite.train(configs.get("bhd-umaze", **TINY_HIER), progress=True)
-    assert "in 3 processes" in capsys.readouterr().out
-    assert set(planner.payloads) == {"hl", "ll", "classifier-hl"}
-    # the children wrote every checkpoint; this process only loaded them
-    assert all(p["from_cache"] for p in planner.payloads.values())
 
 
 def test_a_failed_child_names_its_job_and_shows_its_log(tmp_path, monkeypatch):

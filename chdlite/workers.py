@@ -3,9 +3,9 @@
 A second intra-op thread speeds one training step of the book's small networks up far less than
 twofold (the step is a chain of small convolutions, and two threads spend much of it waiting for
 each other), so on a machine with two cores two models trained side by side, one thread each,
-finish sooner than the same two trained one after the other with two threads each. A hierarchy has three
-independent models (the HL, the LL and a classifier: Algorithm 1 trains each on its own loss),
-which makes it the natural case.
+finish sooner than the same two trained one after the other with two threads each. A hierarchy
+has three independent models (the HL, the LL and a classifier: Algorithm 1 trains each on its
+own loss), which makes it the natural case.
 
 * :class:`Job` is one model to train: a name, the checkpoint it writes, and a picklable
   callable that trains it into the cache (:func:`chdlite.training.cached`).

@@ -53,7 +53,6 @@ def train_many(cfgs, retrain: bool = False, progress: bool = True) -> list:
         _trainer(c.kind)
         for j in _JOBS.get(c.kind, lambda cfg, retrain: [])(c, retrain):
             jobs.setdefault(j.path, j)
-    if len(jobs) > 1 and workers.train_processes() > 1:
-        workers.run_jobs(list(jobs.values()), progress)
+    if workers.run_jobs(list(jobs.values()), progress):
         retrain = False                          # just trained: load them
     return [train(c, retrain=retrain, progress=progress) for c in cfgs]

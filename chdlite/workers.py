@@ -12,8 +12,8 @@ own loss), which makes it the natural case.
 * :func:`run_jobs` runs jobs in up to :func:`train_processes` child processes
   (``python -m chdlite.workers JOB``) with ``CHDLITE_TRAIN_THREADS=1``, longest first as the
   caller orders them, and checks that each wrote its checkpoint; a failed child raises
-  :class:`TrainingJobError` with the end of its log. With one process it runs them in this
-  process instead, one after the other, exactly as :func:`chdlite.train` would.
+  :class:`TrainingJobError` with the end of its log. With one process, or one job, it runs
+  nothing and the caller trains in its own process, exactly as before.
 * ``$CHDLITE_TRAIN_PROCESSES`` sets the count; unset means 1 (off), so commands that already run
   side by side are not multiplied. ``chdlite.book`` turns it on for the chapters.
 
@@ -75,20 +75,19 @@ def _tail(path: Path, n: int = 2000) -> str:
     return "\n".join(lines)[-n:]
 
 
-def run_jobs(jobs: Iterable[Job], progress: bool = True) -> None:
-    """Run every job once: in child processes (``train_processes() > 1`` and more than one job)
-    or here, in order. Returns when all checkpoints exist; raises :class:`TrainingJobError`
-    (and stops the other children) if a child fails."""
+def run_jobs(jobs: Iterable[Job], progress: bool = True) -> bool:
+    """Run the jobs in child processes if there is more than one and ``train_processes() > 1``,
+    and return True when all their checkpoints exist; otherwise run nothing and return False
+    (the caller then trains in its own process, as it would without this module). Raises
+    :class:`TrainingJobError` (and stops the other children) if a child fails."""
     jobs = list(jobs)
     paths = [j.path for j in jobs]
     if len(set(paths)) != len(paths):
         raise ValueError(f"two jobs write the same checkpoint: {[str(p) for p in paths]}")
-    width = max(len(j.name) for j in jobs) if jobs else 0
     procs = min(train_processes(), len(jobs))
     if procs <= 1:
-        for j in jobs:
-            j.train()
-        return
+        return False
+    width = max(len(j.name) for j in jobs)
     for j in jobs:
         if j.prepare is not None:
             j.prepare()
@@ -126,6 +125,7 @@ def run_jobs(jobs: Iterable[Job], progress: bool = True) -> None:
             for p in running:
                 p.kill()
                 p.wait()
+    return True
 
 
 def _main(argv: List[str]) -> int:

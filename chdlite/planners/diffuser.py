@@ -211,4 +211,5 @@ def train(cfg: DiffuserConfig, retrain: bool = False, progress: bool = True) -> 
 def training_jobs(cfg: DiffuserConfig, retrain: bool = False) -> list:
     """The model of ``cfg`` as a :class:`~chdlite.workers.Job` if it is not cached yet (or
     ``retrain``), for :func:`chdlite.train_many`."""
-    return missing(cfg.name, checkpoint_path("diffuser", cfg), partial(train, cfg, retrain), partial(flat_data, cfg), retrain)
+    return missing(cfg.name, checkpoint_path("diffuser", cfg), partial(train, cfg, retrain),
+                   partial(flat_data, cfg), retrain)

@@ -30,7 +30,7 @@ from chdlite.hierarchical_data import (MAZE, hier_data, inpainting_ll_batch, noi
 from chdlite.nets import TemporalUnet
 from chdlite.self_conditioning import SelfConditionedChain, training_denoiser
 from chdlite.training import cached, checkpoint_path, fit, seed_everything
-from chdlite.workers import missing, run_jobs, train_processes
+from chdlite.workers import missing, run_jobs
 
 Tensor = torch.Tensor
 
@@ -178,9 +178,7 @@ def load_payloads(cfg: HierConfig, retrain: bool = False, progress: bool = True)
     """The HL, LL and classifier payloads of a config (each trained only if not cached). With
     ``$CHDLITE_TRAIN_PROCESSES`` above 1 the missing ones train side by side in child processes
     (:mod:`chdlite.workers`) before they are loaded."""
-    jobs = training_jobs(cfg, retrain)
-    if len(jobs) > 1 and train_processes() > 1:
-        run_jobs(jobs, progress)
+    if run_jobs(training_jobs(cfg, retrain), progress):
         retrain = False                      # just trained: load them
     payloads = {"hl": train_hl(cfg, retrain, progress), "ll": train_ll(cfg, retrain, progress)}
     if cfg.classifier != "none":

@@ -130,4 +130,5 @@ def train(cfg: JDMConfig, retrain: bool = False, progress: bool = True) -> JDMPl
 def training_jobs(cfg: JDMConfig, retrain: bool = False) -> list:
     """The model of ``cfg`` as a :class:`~chdlite.workers.Job` if it is not cached yet (or
     ``retrain``), for :func:`chdlite.train_many`."""
-    return missing(cfg.name, checkpoint_path("jdm", cfg), partial(train, cfg, retrain), partial(training_data, cfg), retrain)
+    return missing(cfg.name, checkpoint_path("jdm", cfg), partial(train, cfg, retrain),
+                   partial(training_data, cfg), retrain)

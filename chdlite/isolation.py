@@ -84,12 +84,15 @@ def _evaluate(planner, env_id, episodes, seed, progress=False):
     return evaluate(planner, env_id, episodes=episodes, seed=seed, reference=False, progress=progress)
 
 
-def choose(planner, grid, env_id, val_episodes: int, val_seed: int) -> tuple:
+def choose(planner, grid, env_id, val_episodes: int, val_seed: int, scores=None) -> tuple:
     """(the grid setting with the best mean validation D4RL score, ties to the first; the
-    validation record [{setting, d4rl_mean, success}])."""
+    validation record [{setting, d4rl_mean, success}]). ``scores(setting)``, if given, returns the
+    validation scores of a setting instead of evaluating it here (a caller that has already
+    evaluated some settings on the same episodes passes its memo)."""
     val = []
     for setting in grid:
-        s = _evaluate(planner.with_options(**setting), env_id, val_episodes, val_seed)
+        s = scores(setting) if scores is not None else \
+            _evaluate(planner.with_options(**setting), env_id, val_episodes, val_seed)
         val.append({"setting": setting, "d4rl_mean": float(d4rl_scores(s).mean()), "success": float(s.success.mean())})
     best = max(range(len(val)), key=lambda k: (val[k]["d4rl_mean"], -k))
     return grid[best], val

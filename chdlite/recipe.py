@@ -67,6 +67,12 @@ CANDIDATES = (
 )
 
 
+# BHD's HL classifier scale grids: the isolation table's, and the same with the classifier off.
+# Chapter 6's recipe section shows why the second exists: on the Large maze the HL classifier
+# at scale 1 puts more subgoals inside walls than no classifier does.
+GRIDS = {"isolation": BHD_GRID, "with-unguided": ({"classifier": "none"},) + tuple(BHD_GRID)}
+
+
 class ExpertSubgoals:
     """A planner that replaces BHD's HL by the expert: its subgoals are the states of the
     waypoint expert's own rollout (``evaluation.ExpertPlanner``, seeded like the plan) at the
@@ -109,31 +115,43 @@ def train_seconds(planner) -> dict:
 
 
 def held_out_test(planner, env_id: str, *, val_episodes: int, val_seed: int, episodes: int, seed: int = 0,
-                  progress: bool = False) -> dict:
-    """BHD's HL classifier scale chosen as the isolation table chooses it (``isolation.BHD_GRID``,
-    best mean validation D4RL) and the choice scored on ``episodes`` test episodes (seeds
-    ``seed``.., the isolation table's, which no choice here sees): ``{"grid", "validation",
-    "chosen", "seed", "success", "d4rl", "start_cells"}``."""
+                  progress: bool = False, grid=BHD_GRID, scores=None) -> dict:
+    """BHD's HL classifier scale chosen as the isolation table chooses it (best mean validation
+    D4RL over ``grid``, by default ``isolation.BHD_GRID``) and the choice scored on ``episodes``
+    test episodes (seeds ``seed``.., the isolation table's, which no choice here sees); ``scores``:
+    the caller's memo of validation scores (``isolation.choose``). Returns ``{"grid",
+    "validation", "chosen", "seed", "success", "d4rl", "start_cells"}``."""
     check_seed_split(seed, episodes, val_seed, val_episodes)
-    chosen, val = choose(planner, BHD_GRID, env_id, val_episodes, val_seed)
+    chosen, val = choose(planner, grid, env_id, val_episodes, val_seed, scores=scores)
     s = evaluate(planner.with_options(**chosen), env_id, episodes=episodes, seed=seed, reference=False,
                  progress=progress)
-    return {"grid": list(BHD_GRID), "validation": val, "chosen": chosen, "seed": seed, "success": s.success,
+    return {"grid": list(grid), "validation": val, "chosen": chosen, "seed": seed, "success": s.success,
             "d4rl": d4rl_scores(s), "start_cells": s.start_cells}
+
+
+def _guidance(planner) -> tuple:
+    """What a validation evaluation of ``planner`` depends on beyond its models: its HL classifier
+    and, when it has one, the scale (two settings that agree here give the same plans)."""
+    c = planner.cfg
+    return ("none",) if c.classifier == "none" else (c.classifier, float(c.lambda_g))
 
 
 def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: int = VAL_SEED,
         budget: str = "default", out: Optional[Path] = None, command: str = "", progress: bool = False,
-        expert_row: bool = True, test_episodes: int = 0, test_seed: int = 0) -> dict:
+        expert_row: bool = True, test_episodes: int = 0, test_seed: int = 0, grid: str = "isolation") -> dict:
     """Train (or load) and score every candidate on the validation episodes; with
-    ``test_episodes`` > 0 also :func:`held_out_test` for each HL candidate (the expert row has
-    no HL to choose a scale for)."""
+    ``test_episodes`` > 0 also :func:`held_out_test` for each HL candidate over ``GRIDS[grid]``
+    (the expert row has no HL to choose a scale for). A guidance setting is evaluated on the
+    validation episodes once per candidate: the table's columns and the grid share it."""
+    if grid not in GRIDS:
+        raise ValueError(f"grid must be one of {sorted(GRIDS)}, got {grid!r}")
     if test_episodes:
         check_seed_split(test_seed, test_episodes, val_seed, val_episodes)
     layout = get_layout(maze)
     commit, dirty = git_state()
     res = {"maze": maze, "budget": budget, "commit": commit, "dirty": dirty, "machine": machine_info(),
-           "val_seed": val_seed, "val_episodes": val_episodes, "command": command, "candidates": []}
+           "val_seed": val_seed, "val_episodes": val_episodes, "command": command, "grid": grid,
+           "candidates": []}
     rows = [(name, model, False) for name, model in candidates]
     if expert_row:           # the first candidate's LL between the expert's subgoals
         rows.insert(1, (f"{candidates[0][0]}: LL between expert subgoals", candidates[0][1], True))
@@ -142,14 +160,21 @@ def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: i
         t0 = time.perf_counter()
         planner = chdlite.train(cfg, progress=progress)
         load_s = time.perf_counter() - t0
-        s = evaluate(ExpertSubgoals(planner) if expert else planner, cfg.env_id, episodes=val_episodes,
-                     seed=val_seed, reference=False, progress=progress)
+        memo = {}
+
+        def val(setting, planner=planner, memo=memo):
+            p = planner.with_options(**setting)
+            if _guidance(p) not in memo:
+                memo[_guidance(p)] = evaluate(p, cfg.env_id, episodes=val_episodes, seed=val_seed,
+                                              reference=False, progress=progress)
+            return memo[_guidance(p)]
+
+        s = evaluate(ExpertSubgoals(planner), cfg.env_id, episodes=val_episodes, seed=val_seed,
+                     reference=False, progress=progress) if expert else val({})
         coh = coherence.scores_coherence(s, layout)
         summ = coherence.summarise(coh)
         # the same HL without its classifier: BHD's guidance scale is chosen later, on validation
-        s0 = None if expert or cfg.classifier == "none" else evaluate(
-            planner.with_options(classifier="none"), cfg.env_id, episodes=val_episodes, seed=val_seed,
-            reference=False, progress=progress)
+        s0 = None if expert or cfg.classifier == "none" else val({"classifier": "none"})
         res["candidates"].append({
             "name": name, "model": model, "expert_subgoals": expert, "success": s.success, "d4rl": d4rl_scores(s),
             "train_seconds": {"ll": train_seconds(planner)["ll"]} if expert else train_seconds(planner),
@@ -163,7 +188,8 @@ def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: i
         if test_episodes and not expert:
             res["candidates"][-1]["test"] = held_out_test(planner, cfg.env_id, val_episodes=val_episodes,
                                                           val_seed=val_seed, episodes=test_episodes,
-                                                          seed=test_seed, progress=progress)
+                                                          seed=test_seed, progress=progress, grid=GRIDS[grid],
+                                                          scores=val)
         if out is not None:
             write_json_atomic(out, jsonable(res))
     return res
@@ -236,6 +262,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     help="run only these candidates (names of CANDIDATES; needs --out, and no expert row)")
     ap.add_argument("--test-episodes", type=int, default=0,
                     help="also choose BHD's lambda_g on validation and score it on this many test episodes")
+    ap.add_argument("--grid", default="isolation", choices=sorted(GRIDS),
+                    help="the scale grid of --test-episodes: the isolation table's, or it with the classifier off")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     candidates = CANDIDATES
@@ -250,7 +278,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     torch.set_num_threads(1)
     out = Path(a.out) if a.out else REPO_ROOT / "results" / f"recipe-{a.budget}-{a.maze}.json"
     res = run(a.maze, candidates, val_episodes=a.val_episodes, budget=a.budget, out=out,
-              expert_row=a.only is None, test_episodes=a.test_episodes,
+              expert_row=a.only is None, test_episodes=a.test_episodes, grid=a.grid,
               command="python -m chdlite.recipe " + " ".join(sys.argv[1:]))
     print(table(res))
     print(f"\nwrote {out}")

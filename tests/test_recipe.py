@@ -31,6 +31,25 @@ def test_recipe_records_validation_scores_and_training_costs(isolated_cache, tmp
         recipe.run("umaze", (("tiny", TINY),), val_episodes=2, test_episodes=2, test_seed=VAL_SEED - 1)
 
 
+def test_the_grid_with_the_classifier_off_shares_its_validation_evaluations_with_the_columns(
+        isolated_cache, monkeypatch):
+    calls = []
+    real = recipe.evaluate
+    monkeypatch.setattr(recipe, "evaluate", lambda p, *a, **k: calls.append(recipe._guidance(p)) or real(p, *a, **k))
+    res = recipe.run("umaze", (("tiny", TINY),), val_episodes=2, test_episodes=2, expert_row=False,
+                     grid="with-unguided")
+    c = res["candidates"][0]
+    t = c["test"]
+    assert res["grid"] == "with-unguided" and t["grid"][0] == {"classifier": "none"} and len(t["validation"]) == 3
+    # the unguided column is the grid's first point, the config's scale (1.0) its last: evaluated once each
+    assert t["validation"][0]["success"] == float(np.mean(c["success_unguided"]))
+    assert t["validation"][2]["d4rl_mean"] == pytest.approx(float(np.mean(c["d4rl"])))
+    # three validation settings and the test of the chosen one: four evaluations in all
+    assert len(calls) == 4 and len(set(calls[:3])) == 3
+    with pytest.raises(ValueError, match="grid must be one of"):
+        recipe.run("umaze", (("tiny", TINY),), val_episodes=2, grid="wide")
+
+
 def test_large_hl_recipe_changes_only_the_hl_and_the_search_starts_from_the_shared_recipe():
     import chdlite
     from chdlite.configs import HL_RECIPES

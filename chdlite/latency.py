@@ -64,15 +64,18 @@ def trained(cfg_flat, cfg_bhd, cfg_chd):
     return {"flat": chdlite.train(cfg_flat), "bhd": chdlite.train(cfg_bhd), "chd": chdlite.train(cfg_chd)}
 
 
-def time_rows(rows, obs, goal, n: int, warmup: int, between=None):
+def time_rows(rows, obs, goal, n: int, warmup: int, between=None, per_turn: dict = None):
     """Median plan latency of every row, the rows interleaved (one plan of each in turn) so that
     a change in the machine's load hits all planners alike; ``between()``, if given, runs after
-    each turn (:func:`measure` times the single network calls there, in the same window).
+    each turn (:func:`measure` times the single network calls there, in the same window);
+    ``per_turn`` ({}), if given, receives every row's seconds turn by turn ({key: [s] * n}).
     Returns {key: (seconds, info)}."""
     for _, planner, _ in rows:
         for s in range(warmup):
             planner.plan(obs, goal, seed=s)
     ts = {key: [] for _, _, key in rows}
+    if per_turn is not None:
+        per_turn.update(ts)                     # the same lists, filled below
     info = {}
     for i in range(n):
         for _, planner, key in rows:
@@ -272,10 +275,11 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     # the single calls are timed between the turns of plans, so both come from the same window
     calls = component_calls(by_key["chd"], by_key["bhd"])
     time_calls(calls, 5)                                                    # warm-up
-    samples = {k: [] for k in calls}
-    timed = time_rows(rows, obs, goal, plans, warmup, between=lambda: time_calls(calls, 5, samples))
+    turn_costs, turn_seconds = [], {}           # turn i's calls are the 5 timed right after its plans
+    timed = time_rows(rows, obs, goal, plans, warmup, between=lambda: turn_costs.append(time_calls(calls, 5)),
+                      per_turn=turn_seconds)
     seconds = {key: sec for key, (sec, _) in timed.items()}
-    costs = {k: statistics.median(v) for k, v in samples.items()}
+    costs = {k: statistics.median(x for turn in turn_costs for x in turn[k]) for k in calls}
     hl_c, ll_c = costs["HL call"], costs["LL call (CHD)"]
     return {"maze": maze, "T": T, "plans": plans, "configs": {"flat": cfg_flat, "bhd": cfg_bhd, "chd": cfg_chd},
             "rows": [(name, key, timed[key][0], timed[key][1].get("rounds", T), timed[key][1].get("classifier_calls", 0))
@@ -283,7 +287,9 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
             "seconds": seconds, "costs": costs,
             "floor": (T + 1) * max(hl_c, ll_c) / (T * (hl_c + ll_c)), "threads": torch.get_num_threads(),
             "floors": floors(cfg_chd, costs),
-            "overheads": overheads(cfg_chd, costs, seconds)}
+            "overheads": overheads(cfg_chd, costs, seconds),
+            "paired": paired_floors(cfg_chd, turn_seconds,
+                                    [{k: statistics.median(v) for k, v in turn.items()} for turn in turn_costs])}
 
 
 def floors(cfg_chd, costs: dict) -> dict:
@@ -299,6 +305,33 @@ def floors(cfg_chd, costs: dict) -> dict:
             ideal = ideal_seconds(cfg_chd, costs, guided, contended=True)
             out[f"{name}, contended"] = ideal["chd"] / ideal["bhd"]
     return out
+
+
+def paired_floors(cfg_chd, turn_seconds: dict, turn_costs: list) -> dict:
+    """The measured CHD/BHD ratio against its floors, turn by turn: a turn's ratio is its CHD plan
+    over its BHD plan, and its floors come from the calls timed right after that turn, so a drift
+    of the machine's speed between turns moves both alike. ``turn_seconds`` {key: [s] * n},
+    ``turn_costs`` [{call: s}] * n. Returns {label: {"measured", "floor", "measured - floor"}},
+    each a :func:`_mean_se` over the n turns, for labels "unguided" and "guided" and, where the
+    costs hold the two calls at once, their "..., contended" floors (:func:`floors`)."""
+    out = {}
+    for label, (a, b) in (("unguided", ("chd0", "bhd0")), ("guided", ("chd", "bhd"))):
+        if not {a, b} <= set(turn_seconds):
+            continue
+        ratio = np.asarray(turn_seconds[a]) / np.asarray(turn_seconds[b])
+        for name in (label, f"{label}, contended"):
+            if name.endswith("contended") and "HL + LL at once" not in turn_costs[0]:
+                continue
+            floor = np.array([floors(cfg_chd, c)[name] for c in turn_costs])
+            out[name] = {"measured": _mean_se(ratio), "floor": _mean_se(floor), "measured - floor": _mean_se(ratio - floor)}
+    return out
+
+
+def _mean_se(x) -> dict:
+    """{"mean", "se", "n"} of the samples x (se 0 for a single sample)."""
+    x = np.asarray(x, dtype=np.float64)
+    return {"mean": float(x.mean()), "se": float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0,
+            "n": int(x.size)}
 
 
 def overheads(cfg_chd, costs: dict, seconds: dict) -> dict:

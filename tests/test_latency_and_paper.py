@@ -88,3 +88,33 @@ def test_ideal_seconds_follow_the_schedules():
     assert latency.ideal_seconds(cfg, pair, guided=False, contended=True)["chd"] == 1.0 + (T - 1) * 3.5 + 3.0
     with pytest.raises(KeyError):
         latency.ideal_seconds(cfg, costs, guided=False, contended=True)
+
+
+def test_paired_floors_compare_each_turn_with_the_calls_timed_beside_it():
+    cfg = latency.configs_for("umaze", 4, None, **TINY)[2]
+    costs = {"HL call": 1e-3, "LL call (CHD)": 4e-3, "LL call (BHD)": 4e-3, "segment classifier grad": 2e-3,
+             "HL classifier grad": 0.5e-3, "HL + LL at once": 4.5e-3}
+    slow = {k: 2 * v for k, v in costs.items()}              # the machine twice as slow in turn 2
+    turns = {"chd0": [0.8, 2.0], "bhd0": [1.0, 2.0], "chd": [0.9, 2.0], "bhd": [1.0, 1.6]}
+    res = latency.paired_floors(cfg, turns, [costs, slow])
+    assert set(res) == {"unguided", "guided", "unguided, contended", "guided, contended"}
+    f = latency.floors(cfg, costs)
+    # a floor is a ratio of costs: a machine that slows every call alike leaves it where it was
+    assert latency.floors(cfg, slow) == pytest.approx(f)
+    u = res["unguided"]
+    assert u["measured"]["mean"] == pytest.approx(0.9) and u["measured"]["n"] == 2
+    assert u["floor"]["mean"] == pytest.approx(f["unguided"]) and u["floor"]["se"] == pytest.approx(0.0, abs=1e-12)
+    assert u["measured - floor"]["mean"] == pytest.approx(0.9 - f["unguided"])
+    assert u["measured - floor"]["se"] == pytest.approx(0.1)       # turns 0.8 and 1.0: sd 0.141 / sqrt(2)
+    g = res["guided"]["measured - floor"]
+    assert g["mean"] == pytest.approx((0.9 + 1.25) / 2 - f["guided"])
+    # only the rows that were timed are compared
+    assert set(latency.paired_floors(cfg, {"chd": [1.0], "bhd": [1.0]}, [costs])) == {"guided", "guided, contended"}
+
+
+def test_measure_pairs_every_turn_with_its_own_calls():
+    res = latency.measure("umaze", T=2, plans=3, warmup=0, keys=["bhd", "bhd0", "chd", "chd0"], **TINY)
+    for label in ("unguided", "guided", "unguided, contended", "guided, contended"):
+        p = res["paired"][label]
+        assert p["measured"]["n"] == p["floor"]["n"] == 3
+        assert p["measured - floor"]["mean"] == pytest.approx(p["measured"]["mean"] - p["floor"]["mean"])

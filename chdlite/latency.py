@@ -107,7 +107,8 @@ def component_calls(planner_chd, planner_bhd) -> dict:
     and one HL-classifier gradient, as the planners make them, and the HL and LL calls run at
     once the way an async round runs them (``"HL + LL at once"``: a
     :class:`~chdlite.concurrency.Concurrent` of the config's mode and intra-op threads, in its
-    session). On a machine where two calls slow each other down (cores shared with other work,
+    session), and that round with nothing to run (``"round hand-over (no calls)"``: what passing
+    work to the worker thread and back costs by itself). On a machine where two calls slow each other down (cores shared with other work,
     one memory system) the last costs more than the slower call alone."""
     c = planner_chd.cfg
     dev = planner_chd.device
@@ -129,6 +130,10 @@ def component_calls(planner_chd, planner_bhd) -> dict:
         with pair.session():
             pair(lambda: hl(tau_g, t1), lambda: ll(tau_x, tN, *planner_chd.ll_cond(tau_g)))
 
+    def hand_over():
+        with pair.session():
+            pair(lambda: None, lambda: None)
+
     def no_grad(fn):
         def run():
             with torch.no_grad():
@@ -140,7 +145,8 @@ def component_calls(planner_chd, planner_bhd) -> dict:
             "LL call (BHD)": no_grad(lambda: llb(tau_x, tN, *planner_bhd.ll_cond(tau_g))),
             "segment classifier grad": no_grad(lambda: planner_chd.coupled_gradients(tau_g, tau_x, 5, ctx)),
             "HL classifier grad": hl_grad,
-            "HL + LL at once": no_grad(together)}
+            "HL + LL at once": no_grad(together),
+            "round hand-over (no calls)": no_grad(hand_over)}
 
 
 def _median_call(fn, n=50):

@@ -64,6 +64,11 @@ CANDIDATES = (
     # 200k): the data enters every key, so the LL and the classifier retrain too
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k demonstration steps",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "data": {"n_steps": 400000}}),
+    # the first search's trend (3000, 6000, 12000 steps of the same recipe) one step further: over
+    # two hours of one thread, so run it with $CHDLITE_RESUME_EVERY set (chdlite.resume) to be
+    # able to stop it and continue later
+    ("HL: width 64, lr 3e-3, batch 256, 24000 steps",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 24000}),
 )
 
 

@@ -19,6 +19,7 @@ import math
 import os
 import time
 from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -27,6 +28,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from chdlite import resume
 from chdlite.cache import cache_dir, config_hash
 
 CHECKPOINT_FORMAT = "chdlite-checkpoint"
@@ -130,6 +132,10 @@ class FitResult:
 
 LossFn = Callable[[int, torch.Generator], Dict[str, torch.Tensor]]
 
+# where the model that :func:`cached` is training keeps its resume state (chdlite.resume): set
+# by cached around its train() call, so fit needs no path argument threaded through every trainer
+_RESUME_AT: ContextVar[Optional[Path]] = ContextVar("chdlite_resume_at", default=None)
+
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -165,19 +171,23 @@ def fit(modules: Dict[str, nn.Module], loss_fn: LossFn, *, steps: int, lr: float
         log_every: record the mean loss over this many steps in ``history``.
 
     Runs with :func:`train_threads` intra-op threads and restores the caller's count after.
+    Inside :func:`cached`, with ``$CHDLITE_RESUME_EVERY`` = N, it writes its state every N steps
+    and continues from a state left by an earlier run (:mod:`chdlite.resume`).
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
+    every = positive_int_env(resume.RESUME_ENV, 0)
     with torch_threads(train_threads()):
         return _fit(modules, loss_fn, steps=steps, lr=lr, generator=generator, ema_decay=ema_decay,
                     grad_clip=grad_clip, snapshot_every=snapshot_every, desc=desc, log_every=log_every,
-                    progress=progress, lr_warmup=lr_warmup, lr_schedule=lr_schedule)
+                    progress=progress, lr_warmup=lr_warmup, lr_schedule=lr_schedule,
+                    resume_at=_RESUME_AT.get() if every else None, resume_every=every)
 
 
 def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapshot_every, desc, log_every,
-         progress, lr_warmup, lr_schedule) -> FitResult:
+         progress, lr_warmup, lr_schedule, resume_at=None, resume_every=0) -> FitResult:
     params = [p for m in modules.values() for p in m.parameters()]
     # the fused CPU kernel: one pass over all parameters instead of a loop over ~150 tensors
     opt = torch.optim.Adam(params, lr=lr, fused=True)
@@ -187,8 +197,21 @@ def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapsh
     snapshots: Dict[int, Dict[str, dict]] = {}
     for m in modules.values():
         m.train()
+    first, before = 1, 0.0
+    if resume_at is not None:
+        # the arguments the run depends on, thread count included: a different one changes the bits
+        fingerprint = {"steps": steps, "lr": lr, "ema_decay": ema_decay, "grad_clip": grad_clip,
+                       "snapshot_every": snapshot_every, "log_every": log_every, "lr_warmup": lr_warmup,
+                       "lr_schedule": lr_schedule, "modules": sorted(modules), "threads": torch.get_num_threads()}
+        ema_models = {k: e.model for k, e in ema.items()}
+        state = resume.load(resume_at, fingerprint=fingerprint, modules=modules, ema=ema_models,
+                            optimizer=opt, generator=generator)
+        if state is not None:
+            first, before = state["step"] + 1, state["seconds"]
+            history, acc, snapshots = state["history"], state["acc"], state["snapshots"]
     t0 = time.perf_counter()
-    bar = tqdm(range(1, steps + 1), desc=desc, disable=not progress, mininterval=2.0, dynamic_ncols=True)
+    bar = tqdm(range(first, steps + 1), desc=desc, disable=not progress, mininterval=2.0, dynamic_ncols=True,
+               initial=first - 1, total=steps)
     for step in bar:
         if lr_warmup or lr_schedule != "constant":
             for group in opt.param_groups:
@@ -215,11 +238,15 @@ def _fit(modules, loss_fn, *, steps, lr, generator, ema_decay, grad_clip, snapsh
             bar.set_postfix({k: f"{history[k][-1]:.4f}" for k in losses})
         if snapshot_every and (step % snapshot_every == 0 or step == steps):
             snapshots[step] = {k: {n: v.clone() for n, v in e.model.state_dict().items()} for k, e in ema.items()}
+        if resume_at is not None and step % resume_every == 0 and step < steps:
+            resume.save(resume_at, fingerprint=fingerprint, step=step, modules=modules, ema=ema_models,
+                        optimizer=opt, generator=generator, history=history, acc=acc, snapshots=snapshots,
+                        seconds=before + time.perf_counter() - t0)
     bar.close()
     for m in modules.values():
         m.eval()
     return FitResult(modules=modules, ema={k: e.model for k, e in ema.items()}, history=history,
-                     snapshots=snapshots, seconds=time.perf_counter() - t0, threads=torch.get_num_threads())
+                     snapshots=snapshots, seconds=before + time.perf_counter() - t0, threads=torch.get_num_threads())
 
 
 # -- checkpoints --------------------------------------------------------------------------------
@@ -326,6 +353,14 @@ def cached(kind: str, config, train: Callable[[], dict], retrain: bool = False) 
     path = checkpoint_path(kind, config)
     if path.exists() and not retrain:
         return load_checkpoint(path, kind=kind, config=config) | {"path": str(path), "from_cache": True}
-    parts = train()
+    state = resume.resume_path(path)
+    if retrain:
+        state.unlink(missing_ok=True)             # retrain means from the first step
+    token = _RESUME_AT.set(state)
+    try:
+        parts = train()
+    finally:
+        _RESUME_AT.reset(token)
     save_checkpoint(path, kind=kind, config=config, **parts)
+    state.unlink(missing_ok=True)                 # the finished model replaces it
     return load_checkpoint(path, kind=kind, config=config) | {"path": str(path), "from_cache": False}

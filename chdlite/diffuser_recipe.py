@@ -38,7 +38,7 @@ from chdlite import worlds
 from chdlite.evaluation import d4rl_normalized, evaluate
 from chdlite.mechanisms import VAL_SEED, check_seed_split, mean_se
 from chdlite.planners import diffuser as diffuser_lib
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
 
 # (label, fields of diffuser-<maze> replaced); the first row of each maze is the registered config.
 # H: the registered horizon, Diffuser's public maze2d horizon (128 / 256 / 384), and the plan

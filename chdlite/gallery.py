@@ -26,7 +26,7 @@ from chdlite import coherence, worlds
 from chdlite.envs.maps import get_layout
 from chdlite.evaluation import d4rl_normalized, evaluate
 from chdlite.plotting import draw_maze
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
 
 # The start cells (row, column) that App. E's text names for Fig. 11, in its three groups.
 PAPER_CASES = {

@@ -62,7 +62,7 @@ from chdlite import coherence
 from chdlite.envs.maps import get_layout
 from chdlite.evaluation import evaluate
 from chdlite.mechanisms import AUTHORS, VAL_SEED, add_split_arguments, check_seed_split, d4rl_scores, mean_se
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
 
 SCHEMA = 1
 BHD_GRID = ({"lambda_g": 0.1}, {"lambda_g": 1.0})

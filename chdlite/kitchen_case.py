@@ -31,7 +31,7 @@ from chdlite.cache import plain
 from chdlite.configs import resolve_budget
 from chdlite.kitchen_eval import execute
 from chdlite.kitchen_results import VAL_SEED, test_problems, train_planner
-from chdlite.results import git_state, paired_difference, write_json_atomic
+from chdlite.records import git_state, paired_difference, write_json_atomic
 
 
 def segment_rewards(domain, plan) -> np.ndarray:

@@ -39,7 +39,7 @@ from chdlite.envs.kitchen_demos import demonstrate
 from chdlite.envs.kitchen_optimal import optimal_plan
 from chdlite.kitchen_eval import execute, normalized_cumulative_steps
 from chdlite.paper import KITCHEN_RESULTS
-from chdlite.results import git_state, machine_info, paired_difference, write_json_atomic
+from chdlite.records import git_state, machine_info, paired_difference, write_json_atomic
 
 TRAIN_SEEDS = 100_000          # demonstrations use problem seeds below this
 VAL_SEED = 500_000

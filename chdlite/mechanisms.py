@@ -27,7 +27,7 @@ import chdlite
 from chdlite import coherence
 from chdlite.envs.maps import get_layout
 from chdlite.evaluation import evaluate
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
 
 SCHEMA = 1
 VAL_SEED = 100_000          # validation episodes are seeds VAL_SEED.. ; test episodes seed.. (default 0)

@@ -110,7 +110,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     import chdlite
     from chdlite import configs
     from chdlite.diagnostics import cond_reliance
-    from chdlite.results import REPO_ROOT, git_state, write_json_atomic
+    from chdlite.records import REPO_ROOT, git_state, write_json_atomic
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--maze", default="umaze", choices=["umaze", "medium", "large"])

@@ -35,7 +35,7 @@ from chdlite import data as data_lib
 from chdlite.evaluation import ExpertPlanner, evaluate
 from chdlite.isolation import BHD_GRID, choose
 from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
 
 CANDIDATES = (
     ("shared CPU recipe", {}),

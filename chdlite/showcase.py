@@ -23,7 +23,7 @@ import chdlite
 from chdlite import coherence
 from chdlite.envs.maps import get_layout
 from chdlite.plotting import draw_maze
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
 
 
 def far_start(layout) -> np.ndarray:

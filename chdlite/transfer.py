@@ -26,7 +26,8 @@ import chdlite
 from chdlite import worlds
 from chdlite.evaluation import d4rl_normalized, evaluate
 from chdlite.mechanisms import mean_se
-from chdlite.results import REPO_ROOT, git_state, jsonable, machine_info, stored_train_seconds, write_json_atomic
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
+from chdlite.results import stored_train_seconds
 
 METHODS = ("diffuser", "bhd", "chd")
 

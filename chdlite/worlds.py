@@ -35,7 +35,7 @@ def world_gap(twin: dict, real: dict) -> list:
     in each world and their paired difference real - twin (mean, se, n), after checking that the
     two runs scored the same episodes."""
     from chdlite.evaluation import d4rl_normalized
-    from chdlite.results import paired_difference
+    from chdlite.records import paired_difference
 
     worlds = (twin.get("world", "pymunk"), real.get("world", "pymunk"))
     if worlds != ("pymunk", "pointmaze"):
@@ -66,7 +66,7 @@ def committed_runs(budget: str, world: str, root=None) -> dict:
     import json
     from pathlib import Path
 
-    from chdlite.results import REPO_ROOT
+    from chdlite.records import REPO_ROOT
 
     path = Path(root or REPO_ROOT) / "results" / f"worlds-{budget}-{world}.json"
     if not path.exists():
@@ -87,7 +87,7 @@ def paired_with_runs(scores, maze: str, task: str, runs: dict, methods=("diffuse
     run of :func:`committed_runs` that scored the same episodes; a run of another length is
     skipped, one of the same length on other start or goal cells is refused."""
     from chdlite.evaluation import d4rl_normalized
-    from chdlite.results import paired_difference
+    from chdlite.records import paired_difference
 
     d = d4rl_normalized(scores.returns, maze)
     out = {}
@@ -112,7 +112,7 @@ def rules_gap(planner, maze: str, episodes: int = 150, seed: int = 0, task: str 
     own - D4RL (mean, se, n)."""
     from chdlite.envs.pointmaze import POINTMAZE_RULES
     from chdlite.evaluation import evaluate
-    from chdlite.results import paired_difference
+    from chdlite.records import paired_difference
 
     kw = dict(episodes=episodes, seed=seed, task=task, reference=False, progress=progress)
     scores = {"d4rl": evaluate(planner, env_id(maze, "pointmaze"), **kw),
@@ -134,7 +134,8 @@ def main(argv=None) -> int:
     from pathlib import Path
 
     from chdlite.configs import resolve_budget
-    from chdlite.results import git_state, machine_info, trained_planners, write_json_atomic
+    from chdlite.records import git_state, machine_info, write_json_atomic
+    from chdlite.results import trained_planners
 
     ap = argparse.ArgumentParser(prog="python -m chdlite.worlds", description=main.__doc__)
     ap.add_argument("--rules", action="store_true", required=True, help="compare PointMaze's rules with D4RL's")

@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from chdlite import records
 from chdlite import results as R
 from chdlite.configs import HierConfig
 from chdlite.planners.base import Plan
@@ -72,19 +73,19 @@ def test_paired_difference_is_per_episode():
     # the methods differ by +-1 per episode, but the episodes themselves vary a lot
     a = np.array([10.0, 100.0, 200.0, 50.0])
     b = np.array([9.0, 99.0, 201.0, 49.0])
-    p = R.paired_difference(a, b)
+    p = records.paired_difference(a, b)
     d = a - b
     assert p["n"] == 4 and p["mean"] == pytest.approx(d.mean())
     assert p["se"] == pytest.approx(d.std(ddof=1) / 2.0)
-    u = R.unpaired_difference(a, b)
+    u = records.unpaired_difference(a, b)
     assert u["mean"] == pytest.approx(p["mean"])
     assert u["se"] > 50 * p["se"]                       # the unpaired se is swamped by episode variance
     # reordering one side breaks the pairing and changes the se, not the mean
-    q = R.paired_difference(a, b[::-1])
+    q = records.paired_difference(a, b[::-1])
     assert q["mean"] == pytest.approx(p["mean"]) and q["se"] != pytest.approx(p["se"])
-    assert R.paired_difference([1.0], [0.5]) == {"mean": 0.5, "se": None, "n": 1}
+    assert records.paired_difference([1.0], [0.5]) == {"mean": 0.5, "se": None, "n": 1}
     with pytest.raises(ValueError, match="equal-length"):
-        R.paired_difference([1.0, 2.0], [1.0])
+        records.paired_difference([1.0, 2.0], [1.0])
 
 
 def _fake_scores(starts, goals, seed=0, returns=None):
@@ -300,19 +301,19 @@ def test_main_writes_the_file_and_prints_the_table(tmp_path, monkeypatch, capsys
 def test_config_drift_names_the_fields_that_changed():
     from chdlite import configs
 
-    cfg = R.jsonable(configs.get("diffuser-umaze", budget="default"))
+    cfg = records.jsonable(configs.get("diffuser-umaze", budget="default"))
     res = {"budget": "default", "runs": [{"maze": "umaze", "method": "diffuser", "config": dict(cfg)},
                                           {"maze": "umaze", "method": "chd[classifier=none]", "config": {}}]}
     assert R.config_drift(res) == []
     res["runs"][0]["config"]["train_steps"] = cfg["train_steps"] + 1
     assert R.config_drift(res) == [("umaze", "diffuser", "train_steps", cfg["train_steps"] + 1,
                                           cfg["train_steps"])]
-    hier = R.jsonable(configs.get("chd-umaze", budget="default"))
+    hier = records.jsonable(configs.get("chd-umaze", budget="default"))
     hier["lambda_g"] = 0.0                      # a sampling option is not a different model
     res = {"budget": "default", "runs": [{"maze": "umaze", "method": "chd", "config": hier}]}
     assert R.config_drift(res) == []
     # a field the file predates counts only where today's value is not that field's default
-    old = {k: v for k, v in R.jsonable(configs.get("chd-umaze", budget="default")).items() if k != "segment_reward"}
+    old = {k: v for k, v in records.jsonable(configs.get("chd-umaze", budget="default")).items() if k != "segment_reward"}
     res = {"budget": "default", "runs": [{"maze": "umaze", "method": "chd", "config": old}]}
     assert R.config_drift(res) == []
     old.pop("ll_subgoal_input")                 # registered as "hl_x0", not the field's default "cond"

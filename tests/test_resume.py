@@ -34,12 +34,18 @@ def same_tensors(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_a_stopped_run_resumes_to_the_same_checkpoint_bit_for_bit(isolated_cache, monkeypatch):
+def stopped_run(monkeypatch, cfg: dict, stop_at: int):
+    """A 20-step run of ``cfg`` writing its state every 5 steps, stopped at step ``stop_at``;
+    returns the path of the state it left."""
     monkeypatch.setenv(resume.RESUME_ENV, "5")
-    cfg = {"toy": "stopped"}
-    state = resume.resume_path(checkpoint_path("toy", cfg))
     with pytest.raises(Stop):
-        cached("toy", cfg, toy_trainer(20, stop_at=13))
+        cached("toy", cfg, toy_trainer(20, stop_at=stop_at))
+    return resume.resume_path(checkpoint_path("toy", cfg))
+
+
+def test_a_stopped_run_resumes_to_the_same_checkpoint_bit_for_bit(isolated_cache, monkeypatch):
+    cfg = {"toy": "stopped"}
+    state = stopped_run(monkeypatch, cfg, stop_at=13)
     assert state.exists() and not checkpoint_path("toy", cfg).exists()
     assert torch.load(state, weights_only=True)["step"] == 10            # the last multiple of 5 before the stop
     resumed = cached("toy", cfg, toy_trainer(20))
@@ -54,11 +60,8 @@ def test_a_stopped_run_resumes_to_the_same_checkpoint_bit_for_bit(isolated_cache
 
 
 def test_a_state_from_other_arguments_is_refused_and_retrain_starts_over(isolated_cache, monkeypatch):
-    monkeypatch.setenv(resume.RESUME_ENV, "5")
     cfg = {"toy": "mismatch"}
-    state = resume.resume_path(checkpoint_path("toy", cfg))
-    with pytest.raises(Stop):
-        cached("toy", cfg, toy_trainer(20, stop_at=7))
+    state = stopped_run(monkeypatch, cfg, stop_at=7)
     with pytest.raises(resume.ResumeError, match=r"lr: 0.01 \(file\) vs 0.02"):
         cached("toy", cfg, toy_trainer(20, lr=2e-2))
     assert state.exists()                                                # refused, not overwritten

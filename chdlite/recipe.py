@@ -69,6 +69,10 @@ CANDIDATES = (
     # able to stop it and continue later
     ("HL: width 64, lr 3e-3, batch 256, 24000 steps",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 24000}),
+    # the two changes that led the 12000-step candidates on validation (the EMA decay and the
+    # steps) together; also a run for $CHDLITE_RESUME_EVERY
+    ("HL: width 64, lr 3e-3, batch 256, 24000 steps, EMA decay 0.9995",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 24000, "hl_ema_decay": 0.9995}),
 )
 
 

@@ -11,6 +11,7 @@ import pytest
 
 from chdlite import records
 from chdlite import results as R
+from chdlite import results_file      # where resumable looks up config_drift
 from chdlite.configs import HierConfig
 from chdlite.planners.base import Plan
 
@@ -323,7 +324,7 @@ def test_config_drift_names_the_fields_that_changed():
 def test_resume_keeps_finished_jobs_and_refuses_another_experiment(tmp_path, monkeypatch, capsys):
     calls = []
     monkeypatch.setattr(R, "trained_planners", lambda budget, progress=True: fake_planners(calls))
-    monkeypatch.setattr(R, "config_drift", lambda res: [])     # stand-ins have no registered config
+    monkeypatch.setattr(results_file, "config_drift", lambda res: [])     # stand-ins have no registered config
     out = tmp_path / "r.json"
     base = ["--tasks", "maze2d", "--episodes", "2", "--out", str(out), "--no-progress", "--no-reference"]
     assert R.main(["--mazes", "umaze", *base]) == 0
@@ -338,7 +339,7 @@ def test_resume_keeps_finished_jobs_and_refuses_another_experiment(tmp_path, mon
     assert {(p["maze"]) for p in res["paired"]} == {"umaze", "medium"}
     with pytest.raises(R.ResultsError, match=r"other \['episodes'\]"):
         R.main(["--mazes", "umaze", *base[:2], "--episodes", "3", *base[4:], "--resume"])
-    monkeypatch.setattr(R, "config_drift", lambda res: [("umaze", "bhd", "h", 32, 16)])
+    monkeypatch.setattr(results_file, "config_drift", lambda res: [("umaze", "bhd", "h", 32, 16)])
     with pytest.raises(R.ResultsError, match="registered configs changed"):
         R.main(["--mazes", "umaze", *base, "--resume"])
 

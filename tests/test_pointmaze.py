@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 import chdlite  # noqa: F401  (registers the ids)
 from chdlite import results as R
 from chdlite.envs.maps import get_layout
+from chdlite.envs.pointmaze import ENV_IDS
 from chdlite.evaluation import ExpertPlanner, episode_setups, evaluate
 from chdlite.worlds import env_id, world_gap
 
@@ -25,6 +26,17 @@ def test_the_registered_env_passes_gymnasiums_checker_and_keeps_d4rls_time_limit
     env = gym.make(POINTMAZE)
     assert env.spec.max_episode_steps == 300
     check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_making_the_env_leaves_no_model_file_in_the_temp_folder(tmp_path, monkeypatch):
+    # gymnasium-robotics writes each maze's MuJoCo model into the temp folder; the env removes it
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    env = gym.make(ENV_IDS["large"])
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    assert not list(tmp_path.glob("*.xml"))
     env.close()
 
 

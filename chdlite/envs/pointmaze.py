@@ -19,6 +19,8 @@ It has the attributes the evaluation reads from a twin (``layout``, ``task``, ``
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 from typing import Optional
 
 import gymnasium as gym
@@ -82,6 +84,13 @@ class PointMazeD4RL(gym.Env):
         extra = {} if named else {"maze_map": [list(r) for r in maze_map]}
         self._inner = gym.make(POINTMAZE_IDS[maze_map] if named else "PointMaze_UMaze-v3", continuing_task=True,
                                reset_target=False, **extra).unwrapped
+        # gymnasium-robotics (1.4, maze_v4.Maze.make_maze) writes each new maze's MuJoCo model to
+        # its own file in the temp folder and never removes it; MuJoCo has read it by now, so
+        # it goes (otherwise every evaluation leaves files behind)
+        xml = getattr(self._inner, "tmp_xml_file_path", None)
+        if xml and os.path.dirname(os.path.abspath(xml)) == os.path.abspath(tempfile.gettempdir()) \
+                and os.path.exists(xml):
+            os.remove(xml)
         self._inner.position_noise_range = self.position_noise_range
         self.observation_space = self._inner.observation_space
         self.action_space = self._inner.action_space

@@ -38,6 +38,9 @@ def test_making_the_env_leaves_no_model_file_in_the_temp_folder(tmp_path, monkey
     env.step(env.action_space.sample())
     assert not list(tmp_path.glob("*.xml"))
     env.close()
+    from chdlite.envs import twin                     # the twin's raw PointMaze, made for its expert check
+    twin.expert_returns("umaze", backend="pointmaze", episodes=1)
+    assert not list(tmp_path.glob("*.xml"))
 
 
 def test_reset_puts_the_ball_near_the_cell_centre_and_the_goal_exactly_at_its_centre():

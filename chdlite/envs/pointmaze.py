@@ -84,13 +84,7 @@ class PointMazeD4RL(gym.Env):
         extra = {} if named else {"maze_map": [list(r) for r in maze_map]}
         self._inner = gym.make(POINTMAZE_IDS[maze_map] if named else "PointMaze_UMaze-v3", continuing_task=True,
                                reset_target=False, **extra).unwrapped
-        # gymnasium-robotics (1.4, maze_v4.Maze.make_maze) writes each new maze's MuJoCo model to
-        # its own file in the temp folder and never removes it; MuJoCo has read it by now, so
-        # it goes (otherwise every evaluation leaves files behind)
-        xml = getattr(self._inner, "tmp_xml_file_path", None)
-        if xml and os.path.dirname(os.path.abspath(xml)) == os.path.abspath(tempfile.gettempdir()) \
-                and os.path.exists(xml):
-            os.remove(xml)
+        remove_model_file(self._inner)
         self._inner.position_noise_range = self.position_noise_range
         self.observation_space = self._inner.observation_space
         self.action_space = self._inner.action_space
@@ -165,6 +159,17 @@ class PointMazeD4RL(gym.Env):
 
     def close(self):
         self._inner.close()
+
+
+def remove_model_file(inner) -> None:
+    """Delete the MuJoCo model file of a freshly made gymnasium-robotics maze env (its
+    ``unwrapped``). gymnasium-robotics 1.4 (``maze_v4.Maze.make_maze``) writes each new maze to
+    its own file in the temp folder and never removes it; MuJoCo has read it by the time
+    ``gym.make`` returns, so without this every evaluation leaves files behind."""
+    xml = getattr(inner, "tmp_xml_file_path", None)
+    if xml and os.path.dirname(os.path.abspath(xml)) == os.path.abspath(tempfile.gettempdir()) \
+            and os.path.exists(xml):
+        os.remove(xml)
 
 
 def register() -> None:

@@ -15,6 +15,7 @@ import numpy as np
 from chdlite.envs.expert import WaypointExpert
 from chdlite.envs.maps import EPISODE_STEPS, MAZE_NAMES, get_layout
 from chdlite.envs.maze import GOAL_THRESHOLD, PymunkMazeEnv
+from chdlite.envs.pointmaze import remove_model_file
 
 BACKENDS = ("pymunk", "pointmaze")
 POINTMAZE_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3",
@@ -38,6 +39,7 @@ def _make(maze: str, backend: str):
 
     gym.register_envs(gymnasium_robotics)
     env = gym.make(POINTMAZE_IDS[maze], continuing_task=True, reset_target=False).unwrapped
+    remove_model_file(env)
     env.position_noise_range = 0.1  # D4RL's start noise instead of PointMaze's 0.25
     return env
 

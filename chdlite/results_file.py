@@ -37,7 +37,6 @@ class ResultsError(ValueError):
     """A results file that is missing, unreadable or not a valid chdlite results file."""
 
 
-
 RESUME_FIELDS = ("budget", "seed", "episodes", "methods", "ablations", "chd_options", "reference", "world")
 
 

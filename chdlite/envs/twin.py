@@ -15,11 +15,9 @@ import numpy as np
 from chdlite.envs.expert import WaypointExpert
 from chdlite.envs.maps import EPISODE_STEPS, MAZE_NAMES, get_layout
 from chdlite.envs.maze import GOAL_THRESHOLD, PymunkMazeEnv
-from chdlite.envs.pointmaze import remove_model_file
+from chdlite.envs.pointmaze import POINTMAZE_IDS, remove_model_file
 
 BACKENDS = ("pymunk", "pointmaze")
-POINTMAZE_IDS = {"umaze": "PointMaze_UMaze-v3", "medium": "PointMaze_Medium-v3",
-                 "large": "PointMaze_Large-v3"}
 
 
 def episode_cells(maze: str, episodes: int, seed: int) -> list:

@@ -11,6 +11,10 @@ What it sets, and prints when imported:
 * up to three training processes (``$CHDLITE_TRAIN_PROCESSES``, kept if already set, else
   min(3, cores)): the models a chapter misses from a cold cache train side by side, one thread
   each (``chdlite.workers``), which on two cores takes less time than one after the other;
+* on Linux, up to four evaluation processes (``$CHDLITE_EVAL_PROCESSES``, kept if already set,
+  else min(4, cores)): ``evaluate`` plays its episodes in forked children, one thread each
+  (``chdlite.workers.forked_map``), with the same results as one after the other. Elsewhere
+  ``fork`` is not safe with every system library torch may use, so it stays at 1;
 * ``BUDGET``: the config budget (``$CHDLITE_BUDGET``, else "default", ``configs.resolve_budget``);
 * ``REPO``: the repository folder (where ``results/`` lies; chdlite is installed editable);
 * ``CHAPTER_START``: the clock each chapter's last cell reads to print its running time;
@@ -25,6 +29,7 @@ import json
 import math
 import os
 import pathlib
+import sys
 import time
 
 import matplotlib.pyplot as plt
@@ -37,13 +42,14 @@ from chdlite import data as data_lib
 from chdlite.envs import get_layout
 from chdlite.evaluation import evaluate
 from chdlite.plotting import draw_maze
-from chdlite.workers import TRAIN_PROCESSES_ENV, train_processes
+from chdlite.workers import EVAL_PROCESSES_ENV, TRAIN_PROCESSES_ENV, eval_processes, train_processes
 
 __all__ = ["json", "math", "pathlib", "time", "plt", "np", "torch", "chdlite", "configs", "diagrams",
            "data_lib", "get_layout", "evaluate", "draw_maze", "BUDGET", "REPO", "CHAPTER_START", "load_solutions"]
 
 torch.set_num_threads(1)
 os.environ.setdefault(TRAIN_PROCESSES_ENV, str(max(1, min(3, os.cpu_count() or 1))))
+os.environ.setdefault(EVAL_PROCESSES_ENV, str(max(1, min(4, os.cpu_count() or 1))) if sys.platform == "linux" else "1")
 np.set_printoptions(precision=3, suppress=True)
 BUDGET = configs.resolve_budget()
 REPO = pathlib.Path(chdlite.__file__).resolve().parent.parent
@@ -63,4 +69,5 @@ def load_solutions():
 
 
 print(f"chdlite.book: budget {BUDGET!r}, cache {chdlite.cache.cache_dir()}, torch threads "
-      f"{torch.get_num_threads()}, training processes {train_processes()}, repository {REPO}")
+      f"{torch.get_num_threads()}, training processes {train_processes()}, evaluation processes "
+      f"{eval_processes()}, repository {REPO}")

@@ -46,12 +46,18 @@ class Concurrent:
         self.device = torch.device(device)
         self.intra_op_threads = intra_op_threads
         self._pool: Optional[ThreadPoolExecutor] = None
+        self._pid: Optional[int] = None       # the process that started _pool
         self._streams = None
         self._lock = threading.Lock()
 
     def _ensure(self):
+        if self._pool is not None and self._pid != os.getpid():
+            # a forked child (chdlite.workers.forked_map) inherits the pool object but not its
+            # thread: work submitted to it would never run. Start this process's own.
+            self._pool = None
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="chd-round")
+            self._pid = os.getpid()
             if self.device.type == "cuda":
                 self._streams = [torch.cuda.Stream(device=self.device) for _ in range(2)]
 
@@ -92,7 +98,7 @@ class Concurrent:
                 yield
 
     def close(self):
-        if self._pool is not None:
+        if self._pool is not None and self._pid == os.getpid():
             self._pool.shutdown(wait=True)
             self._pool = None
 

@@ -15,7 +15,6 @@ from typing import Callable, List, Optional, Sequence
 
 import gymnasium as gym
 import numpy as np
-from tqdm import tqdm
 
 from chdlite.cache import atomic_write, cache_dir, config_hash
 from chdlite.envs.expert import WaypointExpert
@@ -23,6 +22,7 @@ from chdlite.envs.maps import MazeLayout
 from chdlite.envs.maze import PHYSICS_VERSION, PymunkMazeEnv
 from chdlite.envs.pointmaze import PointMazeD4RL
 from chdlite.planners.base import Plan
+from chdlite.workers import forked_map
 
 D4RL_REF = {"umaze": (23.85, 161.86), "medium": (13.13, 277.39), "large": (6.7, 273.99)}
 """D4RL's (random, expert) returns for Maze2D; normalised score = 100 (R - min) / (max - min)."""
@@ -282,10 +282,14 @@ def reference_returns(env_id: str, episodes: int = 50, seed: int = 0, task: Opti
                              f"delete it to recompute")
         env.close()
         return out
-    rand, expert = np.zeros(episodes), np.zeros(episodes)
-    for k, (s, start, goal) in enumerate(tqdm(setups, desc="reference", leave=False, disable=not progress)):
-        rand[k] = rollout_policy(random_policy(s), env, s, start, goal).episode_return
-        expert[k] = rollout_policy(expert_policy(u.layout, goal, s), env, s, start, goal).episode_return
+    def both(k):
+        s, start, goal = setups[k]
+        return (rollout_policy(random_policy(s), env, s, start, goal).episode_return,
+                rollout_policy(expert_policy(u.layout, goal, s), env, s, start, goal).episode_return)
+
+    # episodes are independent (each resets the env with its own seed): forked children may share them
+    pairs = forked_map(both, len(setups), desc="reference", progress=progress)
+    rand, expert = np.array([p[0] for p in pairs], np.float64), np.array([p[1] for p in pairs], np.float64)
     env.close()
     with atomic_write(path) as f:
         json.dump({"key": key, "random": rand.tolist(), "expert": expert.tolist()}, f)
@@ -412,7 +416,9 @@ def evaluate(planner, env_id: str, episodes: int = 50, seed: int = 0, task: Opti
     ``start_cells`` restricts the starts; ``reference=False`` skips the self-measured
     normalisation (:func:`reference_returns`, cached on disk); ``env_kwargs`` go to
     ``gymnasium.make`` (e.g. ``chdlite.envs.pointmaze.POINTMAZE_RULES``; not with ``reference``,
-    whose cache knows only the id)."""
+    whose cache knows only the id). ``$CHDLITE_EVAL_PROCESSES`` > 1 plays the episodes in that
+    many forked processes (:func:`chdlite.workers.forked_map`; the chapters turn it on), so the
+    planner must not rely on state that one episode leaves in this process for the next."""
     if env_kwargs and reference:
         raise ValueError("env_kwargs change the env that reference_returns caches by id; pass reference=False")
     _check_args(episodes, seed)
@@ -422,9 +428,10 @@ def evaluate(planner, env_id: str, episodes: int = 50, seed: int = 0, task: Opti
     env = _make(env_id, task, env_kwargs)
     u = _unwrap(env)
     setups = _setups_for(env, episodes, seed, exclude_goal_cell, start_cells)
-    results = []
-    for s, start, goal in tqdm(setups, desc=f"evaluate {u.layout.name}", leave=False, disable=not progress):
-        results.append(rollout(planner, env, s, start, goal))
+    # with $CHDLITE_EVAL_PROCESSES > 1, forked children each play some of the episodes on their
+    # copy of env and planner; every episode resets both with its own seed, so the order is free
+    results = forked_map(lambda k: rollout(planner, env, *setups[k]), len(setups),
+                         desc=f"evaluate {u.layout.name}", progress=progress)
     env.close()
     starts = np.array([r.start_cell for r in results], dtype=np.int64)
     goals = np.array([r.goal_cell for r in results], dtype=np.int64)

@@ -1,4 +1,5 @@
-"""Training several models at once, each in its own process with one torch thread.
+"""Training several models at once, and evaluating many episodes at once, each process with one
+torch thread.
 
 A second intra-op thread speeds one training step of the book's small networks up far less than
 twofold (the step is a chain of small convolutions, and two threads spend much of it waiting for
@@ -19,9 +20,22 @@ own loss), which makes it the natural case.
 
 A child trains with one thread, the in-process path with :func:`~chdlite.training.train_threads`;
 thread counts can change the order of float sums, so the two paths may differ in the last bits.
+
+Evaluation is the same case for a different reason: the episodes of one evaluation are
+independent (episode k uses its own seed for the env and the planner) and each is a chain of
+small single-threaded calls, so two processes finish them in about half the time.
+
+* :func:`forked_map` returns ``[fn(0), ..., fn(n-1)]`` computed in up to
+  :func:`eval_processes` forked children (``$CHDLITE_EVAL_PROCESSES``, unset means 1: off),
+  one torch thread each, in order. A fork inherits ``fn`` and everything it reads (a planner
+  with learner-written hooks, an env), so nothing needs to be picklable but the results.
+  It falls back to the plain loop with one process or item, where ``fork`` is not available,
+  and once CUDA is initialised (a forked child cannot use it). With one thread in the caller
+  as well (``chdlite.book`` sets it) the results are the loop's, bit for bit.
 """
 from __future__ import annotations
 
+import multiprocessing
 import os
 import pickle
 import subprocess
@@ -32,10 +46,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, List, Optional
 
+import torch
+from tqdm import tqdm
+
 from chdlite.cache import cache_dir
 from chdlite.training import TRAIN_THREADS_ENV, positive_int_env
 
 TRAIN_PROCESSES_ENV = "CHDLITE_TRAIN_PROCESSES"
+EVAL_PROCESSES_ENV = "CHDLITE_EVAL_PROCESSES"
 _PACKAGE_PARENT = str(Path(__file__).resolve().parent.parent)
 
 
@@ -126,6 +144,49 @@ def run_jobs(jobs: Iterable[Job], progress: bool = True) -> bool:
                 p.kill()
                 p.wait()
     return True
+
+
+def eval_processes() -> int:
+    """Forked children for :func:`forked_map`: ``$CHDLITE_EVAL_PROCESSES``, else 1."""
+    return positive_int_env(EVAL_PROCESSES_ENV, 1)
+
+
+# what a forked child calls: set by forked_map just before it forks, read only in the children
+_FORKED_FN: Optional[Callable[[int], object]] = None
+
+
+def _one_thread():
+    # a second OpenMP thread per child would put four on two cores (see chdlite.book)
+    torch.set_num_threads(1)
+
+
+def _call_forked(i: int):
+    return _FORKED_FN(i)
+
+
+def forked_map(fn: Callable[[int], object], n: int, processes: Optional[int] = None,
+               desc: str = "", progress: bool = False) -> list:
+    """``[fn(i) for i in range(n)]``, in up to ``processes`` (default :func:`eval_processes`)
+    forked children with one torch thread each, or in this process where that is off or not
+    possible (see the module docstring). ``fn``'s results must be picklable; an exception in a
+    child is raised here. ``desc`` / ``progress``: a progress bar over the items."""
+    global _FORKED_FN
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    procs = min(eval_processes() if processes is None else processes, n)
+    if procs < 1 and n:
+        raise ValueError(f"processes must be >= 1, got {processes}")
+    bar = lambda it: tqdm(it, total=n, desc=desc, leave=False, disable=not progress)
+    if procs <= 1 or "fork" not in multiprocessing.get_all_start_methods() or torch.cuda.is_initialized():
+        return [fn(i) for i in bar(range(n))]
+    if _FORKED_FN is not None:
+        raise RuntimeError("forked_map is not reentrant: fn called forked_map itself")
+    _FORKED_FN = fn
+    try:
+        with multiprocessing.get_context("fork").Pool(procs, initializer=_one_thread) as pool:
+            return list(bar(pool.imap(_call_forked, range(n))))
+    finally:
+        _FORKED_FN = None
 
 
 def _main(argv: List[str]) -> int:

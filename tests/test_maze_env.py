@@ -152,6 +152,23 @@ def test_reset_defaults_per_task_and_determinism():
         np.testing.assert_array_equal(a[k], b[k])
 
 
+def test_an_episode_does_not_depend_on_how_the_previous_one_ended():
+    """evaluate may play episodes in any order (forked processes): a reset must leave nothing of
+    the last episode, such as the solver state of a ball pressed into a wall."""
+    def episode(env, seed):
+        env.reset(seed=seed, options={"reset_cell": (3, 2), "goal_cell": (1, 1)})
+        path = []
+        for t in range(150):                   # towards the wall on the left, then up along it
+            path.append(env.step(np.array([-1.0, 0.3 if t > 60 else 0.0]))[0]["observation"])
+        return np.array(path)
+
+    used = PymunkMazeEnv("umaze")
+    used.reset(seed=0, options={"reset_cell": (1, 3), "goal_cell": (1, 1)})
+    for _ in range(80):                        # the last episode ends pressed into a wall
+        used.step(np.array([0.0, 1.0]))
+    np.testing.assert_array_equal(episode(used, 5), episode(PymunkMazeEnv("umaze"), 5))
+
+
 @pytest.mark.parametrize("options, message", [
     ({"reset_cell": (0, 0)}, "reset_cell \\(0, 0\\) is a wall"),
     ({"goal_cell": (2, 1)}, "goal_cell \\(2, 1\\) is a wall"),

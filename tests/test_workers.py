@@ -81,3 +81,45 @@ def test_bad_settings_are_refused(tmp_path, monkeypatch):
     job = workers.Job("a", tmp_path / "x.pt", partial(int, "1"))
     with pytest.raises(ValueError, match="two jobs write the same checkpoint"):
         workers.run_jobs([job, workers.Job("b", tmp_path / "x.pt", partial(int, "2"))])
+
+
+# -- forked_map: evaluation episodes in forked children --------------------------------------------
+def test_forked_map_runs_in_children_in_order_and_reads_what_it_inherits():
+    import os
+    table = {"scale": 3, "fn": lambda i: i * i}           # a lambda: unpicklable, and it need not be
+    fn = lambda i: (table["scale"] * table["fn"](i), os.getpid())
+    out = workers.forked_map(fn, 7, processes=2)
+    assert [v for v, _ in out] == [3 * i * i for i in range(7)]
+    pids = {p for _, p in out}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2     # it forked: nothing ran here
+    assert workers.forked_map(fn, 3, processes=1) == [(3 * i * i, os.getpid()) for i in range(3)]
+    assert workers.forked_map(fn, 0, processes=2) == []
+
+
+def test_forked_map_raises_a_childs_error_and_rejects_bad_counts():
+    def fn(i):
+        if i == 2:
+            raise ValueError("episode 2 went wrong")
+        return i
+    with pytest.raises(ValueError, match="episode 2 went wrong"):
+        workers.forked_map(fn, 4, processes=2)
+    with pytest.raises(ValueError, match="n must be >= 0"):
+        workers.forked_map(fn, -1, processes=2)
+    with pytest.raises(ValueError, match="processes must be >= 1"):
+        workers.forked_map(fn, 3, processes=0)
+
+
+def test_evaluate_in_forked_processes_matches_one_after_the_other(isolated_cache, monkeypatch):
+    import numpy as np
+    from chdlite.evaluation import evaluate
+    chd, _, flat = chdlite.train_many(tiny_configs(), progress=False)
+    assert chd.cfg.parallel == "threads"      # the async sampler's worker thread must exist in a child
+    for planner in (chd, flat):
+        runs = {}
+        for n in ("1", "2"):
+            monkeypatch.setenv(workers.EVAL_PROCESSES_ENV, n)
+            runs[n] = evaluate(planner, planner.cfg.env_id, episodes=5, seed=3, reference=False, progress=False)
+        a, b = runs["1"], runs["2"]
+        assert np.array_equal(a.returns, b.returns) and np.array_equal(a.start_cells, b.start_cells)
+        for x, y in zip(a.episodes, b.episodes):
+            assert x.seed == y.seed and np.array_equal(x.plan.states, y.plan.states) and np.array_equal(x.path, y.path)

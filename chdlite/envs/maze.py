@@ -36,7 +36,8 @@ RADIUS = 0.1
 GEAR = 100.0
 DAMPING = 1.0
 VEL_LIMIT = 5.0
-PHYSICS_VERSION = 1  # part of every cache key built on rollouts of this env; bump on changes
+PHYSICS_VERSION = 2  # part of every cache key built on rollouts of this env; bump on changes
+# (2: reset starts from a fresh ball, so an episode no longer depends on the one before it)
 GOAL_THRESHOLD = 0.5  # D4RL's sparse reward radius (PointMaze uses 0.45)
 TASKS = ("maze2d", "multi2d")
 _SKIN = 0.002  # most a substep may move the ball towards a wall (its possible overlap)
@@ -144,15 +145,19 @@ class PymunkMazeEnv(gym.Env):
             box.elasticity = 0.0
             box.filter = pymunk.ShapeFilter(categories=_WALLS)
             space.add(box)
+        self._wall_filter = pymunk.ShapeFilter(mask=_WALLS)
+        self._space = space
+        self._add_ball()
+        self._build_field()
+
+    def _add_ball(self) -> None:
         body = pymunk.Body(MASS, math.inf)
         ball = pymunk.Circle(body, RADIUS)
         ball.friction = 0.0
         ball.elasticity = 0.0
         ball.filter = pymunk.ShapeFilter(categories=_BALL, mask=_WALLS)
-        space.add(body, ball)
-        self._wall_filter = pymunk.ShapeFilter(mask=_WALLS)
-        self._space, self._body = space, body
-        self._build_field()
+        self._space.add(body, ball)
+        self._body, self._stepped = body, False
 
     def _build_field(self, res: float = 0.05) -> None:
         """Distance from each node of a ``res``-spaced lattice to the nearest wall box.
@@ -228,6 +233,7 @@ class PymunkMazeEnv(gym.Env):
         one step.
         """
         body = self._body
+        self._stepped = True
         vx, vy = body.velocity
         fx = fx_motor - DAMPING * vx
         fy = fy_motor - DAMPING * vy
@@ -278,6 +284,13 @@ class PymunkMazeEnv(gym.Env):
         start = start + rng.uniform(-r, r, size=2)
         vel = rng.normal(0.0, self.velocity_noise, size=2) if self.velocity_noise > 0 else np.zeros(2)
         vel = np.clip(vel, -VEL_LIMIT, VEL_LIMIT)  # only matters for absurd noise levels
+        if self._stepped:
+            # a fresh ball: a used one carries solver state that reset cannot set (the bias
+            # velocity of its last wall contact, cached contacts), and an episode would then
+            # depend, in the last bits, on how the previous one ended. Now episode k is the same
+            # whatever ran before it (evaluate may play episodes in any order, in any process).
+            self._space.remove(self._body, *self._body.shapes)
+            self._add_ball()
         self._put(start[0], start[1], vel[0], vel[1])
         self._needs_reset = False
         x, y, vx, vy = float(start[0]), float(start[1]), float(vel[0]), float(vel[1])

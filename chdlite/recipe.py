@@ -73,6 +73,11 @@ CANDIDATES = (
     # steps) together; also a run for $CHDLITE_RESUME_EVERY
     ("HL: width 64, lr 3e-3, batch 256, 24000 steps, EMA decay 0.9995",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 24000, "hl_ema_decay": 0.9995}),
+    # the 400k candidate trained again from another initialisation and batch order (the same
+    # demonstrations): whether its test score is the data's or one training run's
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k demonstration steps; training seed 1",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "data": {"n_steps": 400000},
+      "seed": 1}),
 )
 
 

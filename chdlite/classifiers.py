@@ -9,7 +9,7 @@ Modes (``HierConfig.classifier``):
 * ``"segment"``: one network shared by all segments, p_phi(O_i | g_{t,i}, tau^x_{t,i}) on a
   segment [B, h, 6] with its noisy subgoal pair [B, 8] as cond -> [B], the segment's reward;
   log p(O_{1:N}) = sum_i (Eq. 13). With ``cls_goal_input`` the cond also holds the plan's goal
-  g_K, [B, 12] (a deviation from Eq. 13: the reward of ``data.segment_rewards`` counts a
+  g_K, [B, 12] (a deviation from Eq. 13: the reward of ``rewards.segment_rewards`` counts a
   segment's steps before the *goal* is reached, which its own states and pair cannot tell).
 * ``"trajectory"``: one network over all N segments concatenated in time [B, N h, 6] with cond =
   the flat subgoals [B, 4K] -> [B], the total reward (the "w/o segment-wise" ablation).
@@ -151,7 +151,7 @@ def _mismatch_pairs(cfg, hd: HierData, s, i: Tensor, cond: Tensor, pairs: Tensor
     """``cls_mismatch`` (this book's mechanism, not the paper's): with that probability an
     element's segment is shown the noisy pair of another window's random segment (same level t),
     and its target is App. D.4's reward against that pair's subgoal, which the segment usually
-    misses (:func:`data.reward_to_subgoal`). A classifier that has seen such pairs scores how
+    misses (:func:`rewards.reward_to_subgoal`). A classifier that has seen such pairs scores how
     well a segment reaches the subgoal it is given, so its gradient can pull the LL's segment and
     the HL's subgoal towards each other; trained on matched pairs only, every segment reaches
     its subgoal and the pair carries no such signal."""

@@ -18,7 +18,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Optional, Tuple
 
-from chdlite.data import SEGMENT_REWARDS
+from chdlite.rewards import SEGMENT_REWARDS
 from chdlite.envs.maps import ENV_IDS
 from chdlite.self_conditioning import check_supported
 from chdlite.training import LR_SCHEDULES
@@ -253,10 +253,10 @@ class HierConfig:
     ``cls_train_steps``, ``snapshot_every``, ``ema_decay``, ``seed``, ``reward_threshold``,
     ``segment_reward`` (what the segment and trajectory classifiers' segment reward counts; the
     paper's appendices disagree. ``"goal"``, the default: a segment's steps before the plan's
-    goal is reached, ``data.segment_rewards``, what App. E.1 names for the maze experiments
+    goal is reached, ``rewards.segment_rewards``, what App. E.1 names for the maze experiments
     (HDMI's "negative number of steps before reaching the goal", for BHD's and CHD's
     classifiers). ``"subgoal"``: its steps before its own subgoal is reached,
-    ``data.subgoal_segment_rewards``, App. D.4's "spent time steps to achieve the subgoal". The
+    ``rewards.subgoal_segment_rewards``, App. D.4's "spent time steps to achieve the subgoal". The
     choice is linked to ``cls_goal_input``: the "subgoal" reward is a function of the segment
     and its pair, all that Eq. 13's p_phi(O_i | g_{t,i}, tau^x_{t,i}) reads, so it runs with the
     goal input off; the "goal" reward depends on where the goal is, so it needs the goal as a
@@ -265,7 +265,7 @@ class HierConfig:
     on both mazes, which is why it is not the default. BHD's HL classifier always regresses the
     window's return, steps before the goal, App. B and E.1),
     ``cls_mismatch`` (with the "subgoal" reward: the probability that a segment classifier
-    training example shows another window's pair, scored by ``data.reward_to_subgoal``; this
+    training example shows another window's pair, scored by ``rewards.reward_to_subgoal``; this
     book's mechanism, not the paper's),
     ``self_condition`` (HL and LL: Analog Bits' self-conditioning, :mod:`chdlite.self_conditioning`;
     needs ``predict="x0"``, refuses ``ll_resample`` > 1 and ``ll_guidance_weight`` != 1),

@@ -157,7 +157,7 @@ def round_timeline(ax, costs: Dict[str, float], n_guide_steps: int = 1):
 def segment_reward(ax, n_subgoals: int, h: int, k_star: int, rewards: Sequence[float],
                    subgoal_rewards: Optional[Sequence[float]] = None):
     """A window's step rewards r_k (-1 before the goal index k*, 0 after) on its index axis,
-    the segments' boundaries, and each segment's R_i (App. E.1's, from ``data.segment_rewards``)
+    the segments' boundaries, and each segment's R_i (App. E.1's, from ``rewards.segment_rewards``)
     written in its span; App. D.4's per-segment reward below it if given."""
     L = (n_subgoals - 1) * (h - 1) + 1
     k = np.arange(L)

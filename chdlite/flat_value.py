@@ -7,7 +7,7 @@ classifier BHD's HL has, over the whole trajectory instead of the subgoals:
     J_phi(tau_t, t) ~ R(tau) = -k*(tau),     k* = steps before the goal is reached
 
 where the goal is the trajectory's final (x, y) and "reached" means within ``reward_threshold``
-(``data.steps_to_goal``, the return App. E.1 names, the same target as BHD's HL classifier).
+(``rewards.steps_to_goal``, the return App. E.1 names, the same target as BHD's HL classifier).
 The sampler then moves each reverse mean by lambda * Sigma_t * grad J (Diffuser's guided
 sampling; Eq. (15) of App. B written for the flat trajectory), inside the guidance window
 t_stopgrad <= t <= t_max, with the start and goal inpainted again after every gradient step.
@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from chdlite import data as data_lib
+from chdlite import rewards
 from chdlite.configs import DiffuserConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import MAZE, layout_for
@@ -54,7 +55,7 @@ class FlatValueConfig:
     batch_size: int = 64
     train_steps: int = 2000
     lr: float = 1e-3
-    reward_threshold: float = data_lib.REWARD_THRESHOLD
+    reward_threshold: float = rewards.REWARD_THRESHOLD
 
     def __post_init__(self):
         if self.train_steps < 1 or self.batch_size < 1:
@@ -84,7 +85,7 @@ def noisy_value_inputs(cfg: DiffuserConfig, vcfg: FlatValueConfig, d: GaussianDi
     scaled return -k* / (H - 1) of the clean window."""
     idx = torch.randint(0, len(windows.starts), (B,), generator=g).numpy()
     rows = data_lib.stack_window(windows.demos, windows.starts[idx], cfg.horizon)            # raw units
-    R = -data_lib.steps_to_goal(rows, vcfg.reward_threshold).astype(np.float32)
+    R = -rewards.steps_to_goal(rows, vcfg.reward_threshold).astype(np.float32)
     x0 = torch.as_tensor(windows.normalizer.normalize(rows), dtype=torch.float32)
     t = torch.randint(0, d.T + 1, (B,), generator=g)
     st = MAZE.row_states

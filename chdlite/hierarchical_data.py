@@ -14,9 +14,9 @@ LL row, and where an LL row holds its state. A maze row holds one (its first fou
 segment's endpoints can be inpainted; a kitchen row is one action and holds none, so its subgoal
 pair reaches the LL only as a cond vector and every "write the state into the row" below is empty.
 
-The splitting of raw windows and the segment rewards are in :mod:`chdlite.data`; this module
-turns them into tensors for the networks: :class:`HierData` (the normalised demonstrations of a
-config) and one batch builder per trained component.
+The splitting of raw windows is in :mod:`chdlite.data` and the segment rewards in
+:mod:`chdlite.rewards`; this module turns them into tensors for the networks: :class:`HierData`
+(the normalised demonstrations of a config) and one batch builder per trained component.
 """
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from chdlite import data as data_lib
+from chdlite import rewards as rewards_lib     # HierData has a method named rewards
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.guidance import Inpaint
 
@@ -90,7 +91,7 @@ def join_segments(tau_x: Tensor, n_segments: int) -> Tensor:
     """Join maze segments without duplicate endpoints: [B * N, h, D] -> [B, N (h-1) + 1, D].
 
     Segment i contributes its first h - 1 states (the steps it owns, as in
-    ``data.segment_rewards``); the last segment also contributes its final state. (Kitchen
+    ``rewards.segment_rewards``); the last segment also contributes its final state. (Kitchen
     segments share no row; ``KitchenDomain.hier_plan`` joins them at their [PAD]s.)"""
     BN, h, D = tau_x.shape
     x = tau_x.reshape(BN // n_segments, n_segments, h, D)
@@ -220,15 +221,15 @@ class HierData:
         return data_lib.hierarchical_split(self.windows(s), self.K, self.h)[1]
 
     def rewards(self, s: np.ndarray, target: Optional[str] = None) -> np.ndarray:
-        """Segment rewards [B, N] of the raw windows at starts s (``data.segment_rewards`` with
+        """Segment rewards [B, N] of the raw windows at starts s (``rewards.segment_rewards`` with
         ``target``, default the config's ``segment_reward``)."""
         w = self.raw[s[:, None] + np.arange(self.L)[None], :2]
-        return data_lib.segment_rewards(w, self.K, self.h, self.cfg.reward_threshold,
+        return rewards_lib.segment_rewards(w, self.K, self.h, self.cfg.reward_threshold,
                                         self.cfg.segment_reward if target is None else target)
 
     @functools.cached_property
     def pace(self) -> float:
-        """The demonstrations' mean distance per step (env units), for :func:`data.reward_to_subgoal`."""
+        """The demonstrations' mean distance per step (env units), for :func:`rewards.reward_to_subgoal`."""
         return float(np.linalg.norm(np.diff(self.raw[:, :2], axis=0), axis=-1).mean())
 
     def raw_segments(self, s: np.ndarray, i: Tensor) -> np.ndarray:
@@ -247,9 +248,9 @@ class HierData:
 
     def mismatch_rewards(self, s: np.ndarray, i: Tensor, s_other: Tensor, j: Tensor) -> np.ndarray:
         """App. D.4's reward [B] of segment i of the windows at s, scored against another window's
-        subgoal: subgoal j + 1 of the window at ``s_other`` (``data.reward_to_subgoal``, env units)."""
+        subgoal: subgoal j + 1 of the window at ``s_other`` (``rewards.reward_to_subgoal``, env units)."""
         sub_raw = self.raw[np.asarray(s_other) + (np.asarray(j) + 1) * (self.h - 1), :2]
-        return data_lib.reward_to_subgoal(self.raw_segments(s, i), sub_raw, self.cfg.reward_threshold, self.pace)
+        return rewards_lib.reward_to_subgoal(self.raw_segments(s, i), sub_raw, self.cfg.reward_threshold, self.pace)
 
     def any_segments(self, B: int, g: torch.Generator) -> Tensor:
         """B h-step windows starting anywhere in the stream: normalised [B, h, 6]."""

@@ -9,6 +9,7 @@ from torch import nn
 
 import chdlite
 from chdlite import data as data_lib
+from chdlite import rewards
 from chdlite import classifiers, diagnostics, hierarchical_data
 from chdlite.concurrency import Concurrent
 from chdlite.diffusion import GaussianDiffusion
@@ -78,23 +79,23 @@ def test_hierarchical_windows_on_a_stream(cache):
 def test_segment_rewards_count_steps_before_the_goal():
     K, h = 4, 5
     w = _line_window(K, h)                      # moves 1 per step: only the last state is at the goal
-    np.testing.assert_array_equal(data_lib.segment_rewards(w, K, h), [-4, -4, -4])
-    assert data_lib.steps_to_goal(w) == 12
+    np.testing.assert_array_equal(rewards.segment_rewards(w, K, h), [-4, -4, -4])
+    assert rewards.steps_to_goal(w) == 12
     # the agent arrives within 0.5 of the goal at index 6 and stays: k* = 6
     w2 = w.copy()
     w2[6:, 0] = 12.0
     w2[6, 0] = 11.6
-    np.testing.assert_array_equal(data_lib.segment_rewards(w2, K, h), [-4, -2, 0])
+    np.testing.assert_array_equal(rewards.segment_rewards(w2, K, h), [-4, -2, 0])
     # already at the goal: nothing to pay; threshold widens the goal
     w3 = np.zeros_like(w)
-    np.testing.assert_array_equal(data_lib.segment_rewards(w3, K, h), [0, 0, 0])
-    np.testing.assert_array_equal(data_lib.segment_rewards(w, K, h, threshold=4.0), [-4, -4, 0])
+    np.testing.assert_array_equal(rewards.segment_rewards(w3, K, h), [0, 0, 0])
+    np.testing.assert_array_equal(rewards.segment_rewards(w, K, h, threshold=4.0), [-4, -4, 0])
     # batched: [B, N], the sum is minus the steps to the goal
-    r = data_lib.segment_rewards(np.stack([w, w2, w3]), K, h)
+    r = rewards.segment_rewards(np.stack([w, w2, w3]), K, h)
     assert r.shape == (3, 3) and r.dtype == np.float32
-    np.testing.assert_array_equal(-r.sum(1), data_lib.steps_to_goal(np.stack([w, w2, w3])))
+    np.testing.assert_array_equal(-r.sum(1), rewards.steps_to_goal(np.stack([w, w2, w3])))
     with pytest.raises(ValueError):
-        data_lib.segment_rewards(w[:-2], K, h)
+        rewards.segment_rewards(w[:-2], K, h)
 
 
 def test_chd_ll_training_batch_noises_pairs_one_level_less(cache):
@@ -490,24 +491,24 @@ def test_classifier_free_guidance_on_the_pair(cache):
 def test_subgoal_segment_reward_counts_steps_to_the_own_subgoal(cache):
     K, h = 4, 5
     w = _line_window(K, h)                      # moves 1 per step: a segment reaches its end at its last state
-    np.testing.assert_array_equal(data_lib.segment_rewards(w, K, h, target="subgoal"), [-4, -4, -4])
+    np.testing.assert_array_equal(rewards.segment_rewards(w, K, h, target="subgoal"), [-4, -4, -4])
     # segment 1 (steps 4..8) sits on its own subgoal (x = 8) from step 5 on; segment 0 is unchanged
     w2 = w.copy()
     w2[5:9, 0] = 8.0
-    np.testing.assert_array_equal(data_lib.segment_rewards(w2, K, h, target="subgoal"), [-4, -1, -4])
+    np.testing.assert_array_equal(rewards.segment_rewards(w2, K, h, target="subgoal"), [-4, -1, -4])
     # the goal-counting reward pays for every step before the goal; this one only for the own segment's
     w3 = w.copy()
     w3[:, 0] = 0.0                              # never moves: each segment is at its subgoal already
-    np.testing.assert_array_equal(data_lib.segment_rewards(w3, K, h, target="subgoal"), [0, 0, 0])
-    np.testing.assert_array_equal(data_lib.segment_rewards(w3, K, h, target="goal"), [0, 0, 0])
+    np.testing.assert_array_equal(rewards.segment_rewards(w3, K, h, target="subgoal"), [0, 0, 0])
+    np.testing.assert_array_equal(rewards.segment_rewards(w3, K, h, target="goal"), [0, 0, 0])
     w4 = w.copy()
     w4[:9, 0] = 0.0                             # stands still for two segments, then walks to the goal
-    np.testing.assert_array_equal(data_lib.segment_rewards(w4, K, h, target="subgoal"), [0, 0, -4])
-    np.testing.assert_array_equal(data_lib.segment_rewards(w4, K, h, target="goal"), [-4, -4, -4])
-    r = data_lib.segment_rewards(np.stack([w, w2]), K, h, target="subgoal")
+    np.testing.assert_array_equal(rewards.segment_rewards(w4, K, h, target="subgoal"), [0, 0, -4])
+    np.testing.assert_array_equal(rewards.segment_rewards(w4, K, h, target="goal"), [-4, -4, -4])
+    r = rewards.segment_rewards(np.stack([w, w2]), K, h, target="subgoal")
     assert r.shape == (2, 3) and r.dtype == np.float32
     with pytest.raises(ValueError, match="target"):
-        data_lib.segment_rewards(w, K, h, target="horizon")
+        rewards.segment_rewards(w, K, h, target="horizon")
     # the config's choice reaches the classifier's data and key
     cfg = chdlite.configs.get("chd-umaze", **TINY)
     assert cfg.segment_reward == "goal"                    # App. E.1's reading is the default
@@ -516,7 +517,7 @@ def test_subgoal_segment_reward_counts_steps_to_the_own_subgoal(cache):
     hd = hierarchical_data.HierData(sub)
     s = hd.starts[:8]
     raw = hd.raw[s[:, None] + np.arange(hd.L)[None], :2]
-    np.testing.assert_array_equal(hd.rewards(s), data_lib.subgoal_segment_rewards(raw, hd.K, hd.h))
+    np.testing.assert_array_equal(hd.rewards(s), rewards.subgoal_segment_rewards(raw, hd.K, hd.h))
     with pytest.raises(ValueError, match="segment_reward"):
         chdlite.configs.get("chd-umaze", segment_reward="steps")
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from chdlite import configs
-from chdlite import data as data_lib
+from chdlite import rewards
 from chdlite.classifiers import noisy_classifier_inputs, reward_scale
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import TRANSITION_DIM
@@ -57,16 +57,16 @@ def test_pair_information_refuses_bad_input():
 def test_reward_to_subgoal_reached_and_missed():
     seg = np.zeros((2, 5, 2))
     seg[:, :, 0] = np.arange(5) * 0.3                     # moves 0.3 per step along x
-    own = data_lib.reward_to_subgoal(seg, seg[:, -1], threshold=0.5, pace=0.3)
+    own = rewards.reward_to_subgoal(seg, seg[:, -1], threshold=0.5, pace=0.3)
     w = seg[0]                                            # one window of K=2, h=5
-    assert own[0] == data_lib.subgoal_segment_rewards(w, 2, 5, 0.5)[0] == -3.0   # 0.9 is the first within 0.5 of 1.2
+    assert own[0] == rewards.subgoal_segment_rewards(w, 2, 5, 0.5)[0] == -3.0   # 0.9 is the first within 0.5 of 1.2
     far = np.array([[1.2 + 3.0, 0.0], [1.2, 4.0]])       # never within 0.5
-    r = data_lib.reward_to_subgoal(seg, far, threshold=0.5, pace=0.3)
+    r = rewards.reward_to_subgoal(seg, far, threshold=0.5, pace=0.3)
     np.testing.assert_allclose(r, [-(4 + 3.0 / 0.3), -(4 + np.hypot(0, 4.0) / 0.3)], rtol=1e-6)
     with pytest.raises(ValueError, match="pace"):
-        data_lib.reward_to_subgoal(seg, far, pace=0.0)
+        rewards.reward_to_subgoal(seg, far, pace=0.0)
     with pytest.raises(ValueError, match="expects segments"):
-        data_lib.reward_to_subgoal(seg[0], far)
+        rewards.reward_to_subgoal(seg[0], far)
 
 
 def test_mismatched_pairs_are_scored_against_the_pair_they_show():

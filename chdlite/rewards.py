@@ -2,7 +2,8 @@
 
 A window is L = (K - 1)(h - 1) + 1 consecutive demonstration rows in env units (x, y first), cut
 into K subgoals and K - 1 segments of h states by :func:`chdlite.data.hierarchical_split`; its
-goal is its last (x, y). Every reward here is minus a number of steps, so 0 is best.
+goal is its last (x, y). Every reward here is minus a number of steps (0 is best);
+:func:`steps_to_goal` returns the count itself.
 
 =========================  ===============================  ==========================================
 Function                   Shape                            Reward

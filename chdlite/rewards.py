@@ -29,6 +29,11 @@ REWARD_THRESHOLD = 0.5
 """A plan 'has reached' its goal within this distance (D4RL's sparse-reward radius)."""
 
 
+def _check_threshold(threshold) -> None:
+    if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0):
+        raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}")
+
+
 def steps_to_goal(window, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
     """k* = the first window index whose (x, y) lies within ``threshold`` of the window's final
     (x, y) (the goal). window: [B, L, >=2] or [L, >=2]. Returns int64 [B] (or a scalar); always
@@ -38,8 +43,7 @@ def steps_to_goal(window, threshold: float = REWARD_THRESHOLD) -> np.ndarray:
     w = w[None] if single else w
     if w.ndim != 3 or w.shape[-1] < 2 or w.shape[1] < 1:
         raise ValueError(f"steps_to_goal expects windows [B, L, D>=2], got {list(np.shape(window))}")
-    if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0):
-        raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}")
+    _check_threshold(threshold)
     d = np.linalg.norm(w[:, :, :2] - w[:, -1:, :2], axis=-1)     # [B, L]
     k = np.argmax(d <= threshold, axis=1).astype(np.int64)         # first True (the last is True)
     return k[0] if single else k
@@ -124,8 +128,7 @@ def subgoal_segment_rewards(window, n_subgoals: int, h: int, threshold: float = 
     of :func:`segment_rewards` (``target="goal"``) does not allow. window: [B, L, >=2] or [L, >=2]
     raw env units, L = (K-1)(h-1)+1. Returns float32 [B, K-1] (or [K-1]), values in [-(h-1), 0]."""
     w = _checked_windows(window, n_subgoals, h)
-    if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold >= 0):
-        raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}")
+    _check_threshold(threshold)
     single = w.ndim == 2
     w = w[None] if single else w
     first = subgoal_indices(n_subgoals, h)[:-1]                    # [N] first step of each segment

@@ -10,7 +10,9 @@ Seeds: a setting's demonstrations are problems ``default_rng(k)``, k < n_demos (
 scored on the same test problems (paired). The guidance scale of BHD (lambda_g, its HL
 classifier) and of CHD (lambda_g = lambda_x, the coupled segment classifier) is chosen from
 :data:`GUIDANCE_GRID` by the mean completed sub-tasks on ``--val-episodes`` validation problems
-(ties go to the smaller scale); the row records the grid's validation scores. Beside the planners the file holds two references on
+(ties go to the smaller scale). A choice at the grid's top says the best scale may lie beyond it,
+so the grid then grows by a factor of ten, at most :data:`GRID_EXTENSIONS` times, until the choice
+is inside it; the row records the validation score of every scale it tried. Beside the planners the file holds two references on
 those problems: the scripted demonstrator (how long the demonstrations are) and the optimal plan
 (A*, the normaliser of the steps per sub-task, Fig. 5).
 
@@ -51,6 +53,7 @@ VARIANTS = {"chd-hlx0": {"ll_subgoal_input": "hl_x0"}, "diffuser-sc": {"self_con
             "bhd-sc": {"self_condition": True}, "chd-sc": {"self_condition": True}}
 PLANNERS = ("transformer", "diffuser", "bhd", "chd", "chd-hlx0", "diffuser-sc", "bhd-sc", "chd-sc")
 GUIDANCE_GRID = (0.0, 0.1, 1.0, 10.0)
+GRID_EXTENSIONS = 2            # a top choice adds 100, then 1000 (a choice at 1000 is recorded as such)
 SCHEMA = 1
 
 
@@ -142,16 +145,33 @@ def guidance_options(name: str, scale: float) -> dict:
 GUIDED = tuple(p for p in PLANNERS if p.split("-")[0] in ("bhd", "chd"))   # the planners with a guidance scale
 
 
+def best_scale(scores: dict) -> float:
+    """The scale with the best validation score; ties go to the smaller scale."""
+    return max(scores, key=lambda sc: (scores[sc], -sc))
+
+
+def grid_to_try(scores: dict, grid: Sequence[float] = GUIDANCE_GRID, extensions: int = GRID_EXTENSIONS):
+    """The next scale to score given the ones scored so far, or None when the choice is settled:
+    the grid in order, then ten times the top while the best so far is the top (the rule of
+    the module docstring)."""
+    for scale in grid:
+        if scale not in scores:
+            return scale
+    top = max(scores)
+    if best_scale(scores) == top and top > 0 and len(scores) < len(grid) + extensions:
+        return top * 10
+    return None
+
+
 def choose_guidance(name: str, planner: DiffusionOnTokens, difficulty: str, task: str, episodes: int):
-    """(the planner at the scale of :data:`GUIDANCE_GRID` with the best mean completed sub-tasks on
-    ``episodes`` validation problems, {scale: that mean})."""
+    """(the planner at the validated scale: the best mean completed sub-tasks on ``episodes``
+    validation problems over :data:`GUIDANCE_GRID`, grown by :func:`grid_to_try`; {scale: that mean})."""
     problems = test_problems(task, episodes, seed=VAL_SEED)
     scores = {}
-    for scale in GUIDANCE_GRID:
+    while (scale := grid_to_try(scores)) is not None:
         plans = planner.with_options(**guidance_options(name, scale)).plan_batch(problems)
         scores[scale] = float(np.mean([execute(p, a, difficulty).completed for p, a in zip(problems, plans)]))
-    best = max(GUIDANCE_GRID, key=lambda sc: (scores[sc], -sc))
-    return planner.with_options(**guidance_options(name, best)), scores
+    return planner.with_options(**guidance_options(name, best_scale(scores))), scores
 
 
 def train_planner(name: str, difficulty: str, task: str, budget: str, progress: bool):
@@ -175,6 +195,7 @@ def run(settings: Sequence[str], planners: Sequence[str], episodes: int, budget:
         resume: bool = True, progress: bool = True, val_episodes: int = 20) -> dict:
     results = {"schema": SCHEMA, "kind": "kitchen", "command": ["python -m chdlite.kitchen_results"] + sys.argv[1:],
                "budget": budget, "episodes": episodes, "val_episodes": val_episodes, "guidance_grid": GUIDANCE_GRID,
+               "grid_extensions": GRID_EXTENSIONS,
                "test_seed": TEST_SEED, "val_seed": VAL_SEED,
                "train_seeds": f"0..n_demos-1 (< {TRAIN_SEEDS})", "torch_threads": torch.get_num_threads(),
                "machine": machine_info(), "settings": {}}
@@ -284,11 +305,13 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def merge(paths: Sequence[Path]) -> dict:
+def merge(paths: Sequence[Path], replace: bool = False) -> dict:
     """Join result files run side by side: disjoint settings, or the same setting with disjoint
     planners scored on the same test problems (same schema, budget, episodes and test seed). Files
     of different commits may be joined; each planner row then keeps its own ``commit`` and the
-    file lists them all in ``commits``."""
+    file lists them all in ``commits``. With ``replace``, a later file's row takes the place of an
+    earlier file's row of the same setting and planner (a rerun), and ``replaced`` lists each
+    (setting, planner, commit of the row it replaced)."""
     parts = [json.loads(Path(p).read_text()) for p in paths]
     first = parts[0]
     for key in ("schema", "budget", "episodes", "test_seed"):
@@ -298,7 +321,9 @@ def merge(paths: Sequence[Path]) -> dict:
     # a file made by an earlier merge lists its commits and commands already
     commits = sorted({c for p in parts for c in p.get("commits", [p["commit"]])})
     commands = [c for p in parts for c in (p["command"] if "commits" in p else [" ".join(p["command"])])]
-    out = dict(first, command=commands, settings={}, dirty=any(p.get("dirty") for p in parts), commits=commits)
+    out = dict(first, command=commands, settings={}, dirty=any(p.get("dirty") for p in parts), commits=commits,
+               grid_extensions=max(p.get("grid_extensions", 0) for p in parts))
+    replaced = list(first.get("replaced", []))
     for p in parts:
         for name, entry in p["settings"].items():
             if len(commits) > 1:
@@ -311,11 +336,14 @@ def merge(paths: Sequence[Path]) -> dict:
             if have["optimal_length"] != entry["optimal_length"]:
                 raise ValueError(f"cannot merge: setting {name} was scored on other test problems in another file")
             both = set(have["planners"]) & set(entry["planners"])
-            if both:
+            if both and not replace:
                 raise ValueError(f"cannot merge: setting {name} has planner(s) {sorted(both)} in more than one file")
+            replaced += [[name, b, have["planners"][b].get("commit", first["commit"])] for b in sorted(both)]
             have["planners"].update(entry["planners"])
             _pairs(have)
     out["settings"] = {n: out["settings"][n] for n in setting_names() if n in out["settings"]}
+    if replaced:
+        out["replaced"] = replaced
     return out
 
 
@@ -331,11 +359,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--no-resume", action="store_true")
     ap.add_argument("--merge", nargs="+", type=Path, default=None,
                     help="join these result files (of disjoint settings) into --out and stop")
+    ap.add_argument("--replace", action="store_true",
+                    help="with --merge: a later file's (setting, planner) row replaces an earlier one's (a rerun)")
     args = ap.parse_args(argv)
     if args.merge:
         if args.out is None:
             ap.error("--merge needs --out")
-        write_json_atomic(args.out, merge(args.merge))
+        write_json_atomic(args.out, merge(args.merge, replace=args.replace))
         print(table(json.loads(args.out.read_text())))
         return 0
     if args.episodes < 2:

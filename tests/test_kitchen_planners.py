@@ -106,3 +106,38 @@ def test_merge_joins_disjoint_settings_and_refuses_mismatches(tmp_path):
     pb.write_text(json.dumps(c))
     with pytest.raises(ValueError, match="other test problems"):
         R.merge([pa, pb])
+
+
+def test_merge_with_replace_swaps_a_rerun_row_and_records_it(tmp_path):
+    import json
+    base = {"schema": R.SCHEMA, "budget": "default", "episodes": 2, "test_seed": R.TEST_SEED, "dirty": False,
+            "command": ["python -m chdlite.kitchen_results"]}
+    row = lambda *c: {"completed": list(c)}
+    old = dict(base, commit="abc", settings={"hard-single": {"optimal_length": [5, 6],
+                                                             "planners": {"bhd": row(1, 2), "chd": row(0, 0)}}})
+    new = dict(base, commit="def", grid_extensions=2,
+               settings={"hard-single": {"optimal_length": [5, 6], "planners": {"bhd": row(3, 3)}}})
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(old))
+    pb.write_text(json.dumps(new))
+    with pytest.raises(ValueError, match="more than one file"):
+        R.merge([pa, pb])                                     # without replace a repeat is refused
+    merged = R.merge([pa, pb], replace=True)
+    hard = merged["settings"]["hard-single"]
+    assert hard["planners"]["bhd"]["completed"] == [3, 3] and hard["planners"]["bhd"]["commit"] == "def"
+    assert hard["planners"]["chd"]["commit"] == "abc" and hard["paired"]["bhd - chd"]["mean"] == 3.0
+    assert merged["replaced"] == [["hard-single", "bhd", "abc"]] and merged["grid_extensions"] == 2
+
+
+def test_the_guidance_grid_grows_only_while_the_choice_is_at_its_top():
+    grid = R.GUIDANCE_GRID
+    tried = {}
+    assert R.grid_to_try(tried) == grid[0]
+    inside = {0.0: 1.0, 0.1: 2.0, 1.0: 1.5, 10.0: 0.5}          # best inside the grid: settled
+    assert R.grid_to_try(inside) is None
+    top = {0.0: 1.0, 0.1: 1.0, 1.0: 1.5, 10.0: 2.0}             # best at the top: try ten times more
+    assert R.grid_to_try(top) == 100.0
+    assert R.grid_to_try({**top, 100.0: 2.0}) is None            # a tie goes to the smaller scale: settled
+    assert R.grid_to_try({**top, 100.0: 3.0}) == 1000.0
+    assert R.grid_to_try({**top, 100.0: 3.0, 1000.0: 4.0}) is None   # at most GRID_EXTENSIONS times
+    assert R.best_scale({**top, 100.0: 2.0}) == 10.0

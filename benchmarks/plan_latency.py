@@ -4,6 +4,7 @@
     python benchmarks/plan_latency.py --maze large --plans 30
     python benchmarks/plan_latency.py --balanced      # an HL whose call costs as much as the LL's
     python benchmarks/plan_latency.py --trained       # the cached (or freshly trained) models
+    python benchmarks/plan_latency.py --device cuda   # on a GPU: CHD's two calls on two CUDA streams
 
 The machinery is ``chdlite.latency`` (chapter 6 uses it too): all three planners use the same
 LL/flat network, each latency is the median of ``--plans`` plans after ``--warmup`` plans,
@@ -30,7 +31,8 @@ def report(res: dict) -> None:
     T, c = res["T"], res["configs"]["chd"]
     print(f"# plan latency, {res['maze']}, T={T}, K={c.n_subgoals}, h={c.h}, L={c.plan_length}, "
           f"HL net {c.hl_dim} x {tuple(c.hl_dim_mults)}, LL net {c.ll_dim} x {tuple(c.ll_dim_mults)}, "
-          f"torch threads {res['threads']}, {os.cpu_count()} cores, median of {res['plans']} plans")
+          f"torch threads {res['threads']}, {os.cpu_count()} cores, device {res['device']}, "
+          f"median of {res['plans']} plans")
     print(f"# CHD guidance: classifier levels t <= {c.t_max} (t_max), n_guide_steps {c.n_guide_steps}")
     print(f"{'planner':36s} {'latency ms':>11s} {'rounds':>7s} {'classifier calls':>17s}")
     for name, key, sec, rounds, calls in res["rows"]:
@@ -93,21 +95,27 @@ def main(argv=None):
                     help="give the HL the width at which its call costs as much as the LL call (untrained)")
     ap.add_argument("--budget", default=None)
     ap.add_argument("--no-trace", action="store_true", help="run the denoisers eagerly (no torch.jit.trace)")
+    ap.add_argument("--device", default="cpu",
+                    help="cpu (default) or cuda[:n]: every planner on that device; each timed call waits for its kernels")
     args = ap.parse_args(argv)
     if args.plans < 1:
         ap.error("--plans must be >= 1")
     if args.balanced and args.trained:
         ap.error("--balanced builds an HL of another width, which has no trained model: drop --trained")
+    try:
+        device = latency.check_device(args.device)
+    except (ValueError, RuntimeError) as e:
+        ap.error(f"--device: {e}")
     torch.set_num_threads(args.threads)
     over = {"intra_op_threads": args.intra_op}
     if args.balanced:
         _, _, cfg = latency.configs_for(args.maze, args.T, args.budget)
-        dim, costs, ll_c = latency.balanced_hl_dim(cfg)
+        dim, costs, ll_c = latency.balanced_hl_dim(cfg, device=device)
         print(f"# balanced HL: width {dim} x (1, 2, 4); HL call ms by width "
               f"{ {d: round(1e3 * v, 2) for d, v in costs.items()} }, LL call {1e3 * ll_c:.2f} ms")
         over.update(hl_dim=dim, hl_dim_mults=(1, 2, 4))
     res = latency.measure(args.maze, args.T, args.plans, args.warmup, use_trained=args.trained,
-                          budget=args.budget, trace=not args.no_trace, **over)
+                          budget=args.budget, trace=not args.no_trace, device=device, **over)
     report(res)
     return res
 

@@ -59,6 +59,13 @@ def cosine_beta_schedule(T: int, s: float = 0.008) -> Tensor:
 SCHEDULES = {"linear": linear_beta_schedule, "cosine": cosine_beta_schedule}
 
 
+def _draw(shape, generator: Optional[torch.Generator], dtype: torch.dtype, device) -> Tensor:
+    """z ~ N(0, I) of ``shape``, drawn where ``generator`` lives and moved to ``device``: with a CPU
+    generator a seed gives the same noise whether the sampler runs on the CPU or a GPU."""
+    gen_device = generator.device if generator is not None else None
+    return torch.randn(shape, generator=generator, dtype=dtype, device=gen_device).to(device)
+
+
 def _check_T(T):
     if not isinstance(T, int) or T < 1:
         raise ValueError(f"the number of diffusion steps T must be a positive int, got {T!r}")
@@ -177,7 +184,7 @@ class GaussianDiffusion:
         """
         t = self._t(t, x0)
         if noise is None:
-            noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype)
+            noise = _draw(x0.shape, generator, x0.dtype, x0.device)
         return self._at("sqrt_abar", t, x0) * x0 + self._at("sqrt_one_minus_abar", t, x0) * noise
 
     def q_step(self, x_prev: Tensor, t: Union[int, Tensor], noise: Optional[Tensor] = None,
@@ -185,7 +192,7 @@ class GaussianDiffusion:
         """(DDPM-2) one forward step x_t = sqrt(1 - beta_t) x_{t-1} + sqrt(beta_t) eps."""
         t = self._t(t, x_prev)
         if noise is None:
-            noise = torch.randn(x_prev.shape, generator=generator, dtype=x_prev.dtype)
+            noise = _draw(x_prev.shape, generator, x_prev.dtype, x_prev.device)
         return self._at("alphas", t, x_prev).sqrt() * x_prev + self._at("betas", t, x_prev).sqrt() * noise
 
     def q_posterior(self, x0: Tensor, x_t: Tensor, t: Union[int, Tensor]) -> Posterior:
@@ -283,7 +290,7 @@ class GaussianDiffusion:
                   generator: Optional[torch.Generator] = None, noise: Optional[Tensor] = None) -> Tensor:
         """x_{t-1} = mean + exp(log_var / 2) * z, with z = 0 at t = 1 (the last step is the mean)."""
         if noise is None:
-            noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+            noise = _draw(mean.shape, generator, mean.dtype, mean.device)
         nonzero = (t > 1).to(mean.dtype).reshape(-1, *([1] * (mean.dim() - 1)))
         return mean + nonzero * torch.exp(0.5 * log_var) * noise
 
@@ -294,7 +301,7 @@ class GaussianDiffusion:
         x_T ~ N(0, I) of ``shape`` (or given), with the condition applied before the first step,
         as inpainting requires.
         """
-        x = torch.randn(shape, generator=generator, dtype=self.dtype) if x_T is None else x_T
+        x = _draw(shape, generator, self.dtype, self.betas.device) if x_T is None else x_T
         if condition is not None:
             x = condition(x)
         for t in range(self.T, 0, -1):
@@ -306,7 +313,7 @@ class GaussianDiffusion:
                condition=None, guide=None, x_T: Optional[Tensor] = None, return_frames: bool = False):
         """The full reverse loop x_T -> x_0. Returns ``x_0`` ``[shape]`` (and the ``[T+1, *shape]``
         stack of x_T..x_0 when ``return_frames``)."""
-        x = torch.randn(shape, generator=generator, dtype=self.dtype) if x_T is None else x_T
+        x = _draw(shape, generator, self.dtype, self.betas.device) if x_T is None else x_T
         if condition is not None:
             x = condition(x)
         frames = [x]
@@ -327,8 +334,9 @@ class GaussianDiffusion:
         """
         B = x0.shape[0]
         if t is None:
-            t = torch.randint(1, self.T + 1, (B,), generator=generator)
-        noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype)
+            t = torch.randint(1, self.T + 1, (B,), generator=generator,
+                              device=generator.device if generator is not None else None).to(x0.device)
+        noise = _draw(x0.shape, generator, x0.dtype, x0.device)
         x_t = self.q_sample(x0, t, noise)
         w = torch.ones_like(x0) if weights is None else torch.broadcast_to(weights, x0.shape).to(x0.dtype)
         if condition is not None:

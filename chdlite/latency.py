@@ -13,6 +13,10 @@ step pair. With T steps the floor of CHD/BHD is (T+1) max(c_HL, c_LL) / (T (c_HL
 0.516 at T = 32 only when the two costs are equal. :func:`balanced_hl_dim` finds the HL width
 whose call costs as much as the LL call, the situation of the paper's GPU, where both small
 U-Nets are bound by kernel launches rather than arithmetic.
+
+On a GPU (``device="cuda"``) a call returns once its kernels are queued, not when they have
+run, so every timed call here ends with :func:`synchronize`; otherwise each call would look
+nearly free and the ratios would measure the launch queue.
 """
 from __future__ import annotations
 
@@ -64,11 +68,29 @@ def trained(cfg_flat, cfg_bhd, cfg_chd):
     return {"flat": chdlite.train(cfg_flat), "bhd": chdlite.train(cfg_bhd), "chd": chdlite.train(cfg_chd)}
 
 
-def time_rows(rows, obs, goal, n: int, warmup: int, between=None, per_turn: dict = None):
+def synchronize(device) -> None:
+    """Wait until every kernel queued on ``device`` has run (a no-op on the CPU)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def check_device(device) -> torch.device:
+    """``device`` as a torch.device, refused with a ValueError where this machine lacks it."""
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(device)!r} asked for, but torch {torch.__version__} sees no CUDA device here")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda[:n]', got {str(device)!r}")
+    return device
+
+
+def time_rows(rows, obs, goal, n: int, warmup: int, between=None, per_turn: dict = None, device="cpu"):
     """Median plan latency of every row, the rows interleaved (one plan of each in turn) so that
     a change in the machine's load hits all planners alike; ``between()``, if given, runs after
     each turn (:func:`measure` times the single network calls there, in the same window);
-    ``per_turn`` ({}), if given, receives every row's seconds turn by turn ({key: [s] * n}).
+    ``per_turn`` ({}), if given, receives every row's seconds turn by turn ({key: [s] * n});
+    ``device``: where the planners run (each timing waits for its kernels: :func:`synchronize`).
     Returns {key: (seconds, info)}."""
     for _, planner, _ in rows:
         for s in range(warmup):
@@ -79,8 +101,10 @@ def time_rows(rows, obs, goal, n: int, warmup: int, between=None, per_turn: dict
     info = {}
     for i in range(n):
         for _, planner, key in rows:
+            synchronize(device)
             t0 = time.perf_counter()
             p = planner.plan(obs, goal, seed=100 + i)
+            synchronize(device)
             ts[key].append(time.perf_counter() - t0)
             info[key] = p.info
         if between is not None:
@@ -88,16 +112,19 @@ def time_rows(rows, obs, goal, n: int, warmup: int, between=None, per_turn: dict
     return {key: (statistics.median(v), info[key]) for key, v in ts.items()}
 
 
-def time_calls(calls: dict, n: int, samples: dict = None) -> dict:
+def time_calls(calls: dict, n: int, samples: dict = None, device="cpu") -> dict:
     """Time every callable of ``calls`` ({name: fn}) ``n`` times, interleaved (one call of each
     in turn), appending the seconds to ``samples`` ({name: list}, created if None); returns it.
     Interleaving matters on a shared machine, whose speed drifts from one second to the next:
-    timed one after the other, two costs could come from different machines."""
+    timed one after the other, two costs could come from different machines. ``device``: where
+    the calls run (each timing waits for its kernels: :func:`synchronize`)."""
     samples = {k: [] for k in calls} if samples is None else samples
     for _ in range(n):
         for k, fn in calls.items():
+            synchronize(device)
             t0 = time.perf_counter()
             fn()
+            synchronize(device)
             samples[k].append(time.perf_counter() - t0)
     return samples
 
@@ -149,46 +176,47 @@ def component_calls(planner_chd, planner_bhd) -> dict:
             "round hand-over (no calls)": no_grad(hand_over)}
 
 
-def _median_call(fn, n=50):
+def _median_call(fn, n=50, device="cpu"):
     """Median seconds of ``fn()`` over n calls, after 5 warm-up calls."""
-    time_calls({"fn": fn}, 5)                                               # warm-up
-    return statistics.median(time_calls({"fn": fn}, n)["fn"])
+    time_calls({"fn": fn}, 5, device=device)                                # warm-up
+    return statistics.median(time_calls({"fn": fn}, n, device=device)["fn"])
 
 
 def component_costs(planner_chd, planner_bhd, n: int = 50) -> dict:
     """Median seconds of each call of :func:`component_calls`, timed interleaved (:func:`time_calls`)."""
-    calls = component_calls(planner_chd, planner_bhd)
-    time_calls(calls, 5)                                                    # warm-up
-    return {k: statistics.median(v) for k, v in time_calls(calls, n).items()}
+    calls, dev = component_calls(planner_chd, planner_bhd), planner_chd.device
+    time_calls(calls, 5, device=dev)                                        # warm-up
+    return {k: statistics.median(v) for k, v in time_calls(calls, n, device=dev).items()}
 
 
-def hl_call_cost(cfg, n: int = 50) -> float:
+def hl_call_cost(cfg, n: int = 50, device="cpu") -> float:
     """Median seconds of one traced HL call of an (untrained) HL network of ``cfg``, [1, K, 4]."""
-    net = build_hl(cfg).eval()
-    x, t = torch.zeros(1, cfg.n_subgoals, 4), torch.ones(1, dtype=torch.long)
+    net = build_hl(cfg).eval().to(device)
+    x, t = torch.zeros(1, cfg.n_subgoals, 4, device=device), torch.ones(1, dtype=torch.long, device=device)
     traced = trace_network(net, x, t)
     with torch.no_grad():
-        return _median_call(lambda: traced(x, t), n)
+        return _median_call(lambda: traced(x, t), n, device)
 
 
-def ll_call_cost(cfg, n: int = 50) -> float:
+def ll_call_cost(cfg, n: int = 50, device="cpu") -> float:
     """Median seconds of one traced LL call over all N segments, [N, h, 6] (+ the [N, 8] cond)."""
-    net = build_ll(cfg).eval()
-    ex = [torch.zeros(cfg.n_segments, cfg.h, 6), torch.ones(cfg.n_segments, dtype=torch.long)]
+    net = build_ll(cfg).eval().to(device)
+    ex = [torch.zeros(cfg.n_segments, cfg.h, 6, device=device),
+          torch.ones(cfg.n_segments, dtype=torch.long, device=device)]
     if cfg.ll_cond_vector:
-        ex.append(torch.zeros(cfg.n_segments, PAIR_DIM))
+        ex.append(torch.zeros(cfg.n_segments, PAIR_DIM, device=device))
     traced = trace_network(net, *ex)
     with torch.no_grad():
-        return _median_call(lambda: traced(*ex), n)
+        return _median_call(lambda: traced(*ex), n, device)
 
 
-def balanced_hl_dim(cfg, dims=(32, 48, 64, 72, 80, 88, 96, 112, 128, 160), mults=(1, 2, 4)):
-    """The HL width (with ``mults``) whose call cost is closest to the LL call's; returns
-    (dim, {dim: HL seconds}, LL seconds). Stops early once a width costs more than the LL."""
-    ll_c = ll_call_cost(cfg)
+def balanced_hl_dim(cfg, dims=(32, 48, 64, 72, 80, 88, 96, 112, 128, 160), mults=(1, 2, 4), device="cpu"):
+    """The HL width (with ``mults``) whose call cost is closest to the LL call's on ``device``;
+    returns (dim, {dim: HL seconds}, LL seconds). Stops early once a width costs more than the LL."""
+    ll_c = ll_call_cost(cfg, device=device)
     costs = {}
     for d in dims:
-        costs[d] = hl_call_cost(dataclasses.replace(cfg, hl_dim=d, hl_dim_mults=tuple(mults)))
+        costs[d] = hl_call_cost(dataclasses.replace(cfg, hl_dim=d, hl_dim_mults=tuple(mults)), device=device)
         if costs[d] >= ll_c:
             break
     best = min(costs, key=lambda d: abs(costs[d] - ll_c))
@@ -245,9 +273,10 @@ ROWS = (("Diffuser (flat)", "flat", {}),
 
 
 def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, use_trained: bool = False,
-            budget=None, trace: bool = True, keys=None, **hier_overrides) -> dict:
+            budget=None, trace: bool = True, keys=None, device="cpu", **hier_overrides) -> dict:
     """Time the rows of :data:`ROWS` (all, or those whose key is in ``keys``; the component costs
-    need "bhd" and "chd") on one far start of ``maze``; returns a dict with
+    need "bhd" and "chd") on one far start of ``maze``, the planners on ``device`` (on CUDA a
+    threaded CHD round launches its two calls on two streams: :class:`Concurrent`); returns a dict with
     ``rows`` [(name, key, seconds, rounds, classifier_calls)], ``seconds`` {key: s},
     ``costs`` (one call of each network), ``floor`` (the ideal-overlap CHD/BHD ratio of two
     equal-length chains, (T+1) max(c_HL, c_LL) / (T (c_HL + c_LL))), ``floors`` (the exact
@@ -255,15 +284,17 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     measured seconds above its own ideal, :func:`overheads`)."""
     if plans < 1:
         raise ValueError(f"plans must be >= 1, got {plans}")
+    device = check_device(device)
     cfg_flat, cfg_bhd, cfg_chd = configs_for(maze, T, budget, **hier_overrides)
     if not trace:
         cfg_bhd, cfg_chd = (dataclasses.replace(c, trace=False) for c in (cfg_bhd, cfg_chd))
     p = trained(cfg_flat, cfg_bhd, cfg_chd) if use_trained else untrained(cfg_flat, cfg_bhd, cfg_chd)
+    p = {k: planner.to(device) for k, planner in p.items()}   # before tracing: a trace is fixed to its device
     if trace:
         # the flat planner gets the same execution engine as the hierarchical ones
-        ex = [torch.zeros(1, cfg_flat.horizon, 6), torch.ones(1, dtype=torch.long)]
+        ex = [torch.zeros(1, cfg_flat.horizon, 6, device=device), torch.ones(1, dtype=torch.long, device=device)]
         if cfg_flat.endpoint_cond:
-            ex.append(torch.zeros(1, PAIR_DIM))
+            ex.append(torch.zeros(1, PAIR_DIM, device=device))
         p["flat"].net = trace_network(p["flat"].net, *ex)
     known = [key for _, key, _ in ROWS]
     keys = known if keys is None else list(keys)
@@ -280,10 +311,10 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     by_key = {key: planner for _, planner, key in rows}
     # the single calls are timed between the turns of plans, so both come from the same window
     calls = component_calls(by_key["chd"], by_key["bhd"])
-    time_calls(calls, 5)                                                    # warm-up
+    time_calls(calls, 5, device=device)                                     # warm-up
     turn_costs, turn_seconds = [], {}           # turn i's calls are the 5 timed right after its plans
-    timed = time_rows(rows, obs, goal, plans, warmup, between=lambda: turn_costs.append(time_calls(calls, 5)),
-                      per_turn=turn_seconds)
+    timed = time_rows(rows, obs, goal, plans, warmup, per_turn=turn_seconds, device=device,
+                      between=lambda: turn_costs.append(time_calls(calls, 5, device=device)))
     seconds = {key: sec for key, (sec, _) in timed.items()}
     costs = {k: statistics.median(x for turn in turn_costs for x in turn[k]) for k in calls}
     hl_c, ll_c = costs["HL call"], costs["LL call (CHD)"]
@@ -292,6 +323,7 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
                      for name, _, key in rows],
             "seconds": seconds, "costs": costs,
             "floor": (T + 1) * max(hl_c, ll_c) / (T * (hl_c + ll_c)), "threads": torch.get_num_threads(),
+            "device": str(device),
             "floors": floors(cfg_chd, costs),
             "overheads": overheads(cfg_chd, costs, seconds),
             "paired": paired_floors(cfg_chd, turn_seconds,

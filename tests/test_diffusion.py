@@ -154,3 +154,14 @@ def test_step_index_is_checked_as_int_and_as_tensor():
     for bad in (True, torch.tensor([1.0, 2.0, 3.0]), torch.tensor([True, False, True])):
         with pytest.raises(TypeError, match="integers"):
             d._t(bad, x)
+
+
+def test_drawn_noise_is_the_generators_and_lands_where_the_samples_are():
+    """The samplers draw z from the generator on its own device and move it to the samples':
+    with a CPU generator a seed gives the same noise on every device (checked here on the CPU)."""
+    d = GaussianDiffusion(4)
+    x0 = torch.zeros(2, 3)
+    got = d.q_sample(x0, 4, generator=torch.Generator().manual_seed(5))
+    z = torch.randn(2, 3, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(got, d.sqrt_one_minus_abar[4].to(x0.dtype) * z)
+    assert got.device == x0.device

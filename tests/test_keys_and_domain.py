@@ -188,3 +188,10 @@ def test_every_planner_refuses_bad_endpoints(untrained_planners, kind):
         planner.plan(FREE_START, np.array([np.nan, 1.0]))
     with pytest.raises(ValueError, match="start position"):
         planner.plan(np.array([0.0, 0.0, 0.0, 0.0]), FREE_GOAL)
+
+
+def test_the_flat_planner_moves_to_a_device_and_plans_the_same(untrained_planners):
+    p = untrained_planners["diffuser"]
+    before = p.plan(FREE_START, FREE_GOAL, seed=2).states
+    assert p.to("cpu") is p and p.device == torch.device("cpu")
+    assert np.array_equal(p.plan(FREE_START, FREE_GOAL, seed=2).states, before)

@@ -118,3 +118,27 @@ def test_measure_pairs_every_turn_with_its_own_calls():
         p = res["paired"][label]
         assert p["measured"]["n"] == p["floor"]["n"] == 3
         assert p["measured - floor"]["mean"] == pytest.approx(p["measured"]["mean"] - p["floor"]["mean"])
+
+
+def test_the_device_is_checked_and_recorded():
+    with pytest.raises(ValueError, match="device must be"):
+        latency.check_device("mps")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            latency.check_device("cuda")
+        with pytest.raises(ValueError, match="no CUDA device"):
+            latency.measure("umaze", T=2, plans=1, device="cuda", **TINY)
+    res = latency.measure("umaze", T=2, plans=1, warmup=0, keys=["bhd", "chd"], device="cpu", **TINY)
+    assert res["device"] == "cpu"
+
+
+def test_the_benchmark_refuses_a_device_it_does_not_have(capsys):
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).parent.parent / "benchmarks" / "plan_latency.py"
+    spec = importlib.util.spec_from_file_location("plan_latency", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    with pytest.raises(SystemExit):
+        bench.main(["--device", "tpu"])
+    assert "--device" in capsys.readouterr().err

@@ -91,6 +91,7 @@ class DiffuserPlanner:
     def __init__(self, cfg: DiffuserConfig, net: TemporalUnet, diffusion: GaussianDiffusion,
                  normalizer: "data_lib.Normalizer", history: Optional[dict] = None, checkpoint: Optional[dict] = None):
         self.cfg, self.net, self.diffusion, self.normalizer = cfg, net.eval(), diffusion, normalizer
+        self.device = next(net.parameters()).device
         self.domain = for_config(cfg, normalizer)
         self.layout = self.domain.layout
         self.history = history or {}
@@ -101,11 +102,21 @@ class DiffuserPlanner:
         return self.cfg.horizon
 
     def endpoints(self, obs, goal, batch: int = 1):
-        """(inpainting condition, endpoint vector [batch, 2 D]) of a plan request (refused with a
-        ValueError where the domain cannot plan it)."""
+        """(inpainting condition, endpoint vector [batch, 2 D]) of a plan request, on the
+        planner's device (refused with a ValueError where the domain cannot plan it)."""
         s0, sg = self.domain.endpoints(obs, goal)
         s0, sg = s0.expand(batch, -1), sg.expand(batch, -1)
-        return endpoint_condition(s0, sg, self.horizon, self.layout), endpoint_vector(s0, sg)
+        cond = endpoint_condition(s0, sg, self.horizon, self.layout).to(self.device)
+        return cond, endpoint_vector(s0, sg).to(self.device)
+
+    def to(self, device) -> "DiffuserPlanner":
+        """Move the network and the schedule to ``device`` (e.g. "cuda"), in place; returns self.
+        The plan's noise still comes from a CPU generator, so a seed plans the same samples on
+        every device (up to the device's arithmetic)."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
+        self.diffusion.to(self.device)
+        return self
 
     @torch.no_grad()
     def plan(self, obs, goal_xy, seed: int = 0, return_frames: bool = False, guide: Optional[ValueGuide] = None):

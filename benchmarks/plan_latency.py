@@ -104,7 +104,7 @@ def main(argv=None):
         ap.error("--balanced builds an HL of another width, which has no trained model: drop --trained")
     try:
         device = latency.check_device(args.device)
-    except (ValueError, RuntimeError) as e:
+    except ValueError as e:
         ap.error(f"--device: {e}")
     torch.set_num_threads(args.threads)
     over = {"intra_op_threads": args.intra_op}

@@ -77,7 +77,10 @@ def synchronize(device) -> None:
 
 def check_device(device) -> torch.device:
     """``device`` as a torch.device, refused with a ValueError where this machine lacks it."""
-    device = torch.device(device)
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"device must be 'cpu' or 'cuda[:n]', got {device!r} ({e})") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {str(device)!r} asked for, but torch {torch.__version__} sees no CUDA device here")
     if device.type not in ("cpu", "cuda"):

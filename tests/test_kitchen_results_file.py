@@ -36,8 +36,14 @@ def test_rows_agree_with_their_episodes_and_the_guidance_with_its_validation():
             assert ((0 <= c) & (c <= 10)).all()
             if p in R.GUIDED:
                 val = {float(k): v for k, v in row["validation_completed"].items()}
-                assert set(val) == set(DIFFUSION["guidance_grid"])
-                best = max(val, key=lambda sc: (val[sc], -sc))
+                # the scales tried are the grid's, grown exactly as the rule says (none missing, none extra)
+                tried, nxt = {}, R.grid_to_try({}, DIFFUSION["guidance_grid"], DIFFUSION.get("grid_extensions", 0))
+                while nxt is not None:
+                    assert nxt in val, (name, p, nxt)
+                    tried[nxt] = val[nxt]
+                    nxt = R.grid_to_try(tried, DIFFUSION["guidance_grid"], DIFFUSION.get("grid_extensions", 0))
+                assert set(tried) == set(val), (name, p, sorted(val))
+                best = R.best_scale(val)
                 assert row["guidance"]["lambda_g"] == best
                 if not p.startswith("bhd"):
                     assert row["guidance"]["lambda_x"] == best

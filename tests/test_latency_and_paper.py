@@ -121,8 +121,9 @@ def test_measure_pairs_every_turn_with_its_own_calls():
 
 
 def test_the_device_is_checked_and_recorded():
-    with pytest.raises(ValueError, match="device must be"):
-        latency.check_device("mps")
+    for bad in ("mps", "tpu", 3.5):
+        with pytest.raises(ValueError, match="device must be"):
+            latency.check_device(bad)
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA device"):
             latency.check_device("cuda")

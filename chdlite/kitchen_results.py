@@ -163,6 +163,22 @@ def grid_to_try(scores: dict, grid: Sequence[float] = GUIDANCE_GRID, extensions:
     return None
 
 
+def grid_edge_pairs(results: dict) -> List[tuple]:
+    """The (setting, planner) pairs of a results file whose validated scale is the top of the
+    grid it searched (its ``guidance_grid`` grown ``grid_extensions`` times): the best scale may
+    lie beyond it, so these are the pairs to validate again on a wider grid."""
+    grid, ext = tuple(results["guidance_grid"]), results.get("grid_extensions", 0)
+    out = []
+    for name, entry in results["settings"].items():
+        for planner, row in entry["planners"].items():
+            if "guidance" not in row:
+                continue
+            val = {float(k): v for k, v in row["validation_completed"].items()}
+            if grid_to_try(val, grid, ext) is None and best_scale(val) == max(val) and max(val) > 0:
+                out.append((name, planner))
+    return out
+
+
 def choose_guidance(name: str, planner: DiffusionOnTokens, difficulty: str, task: str, episodes: int):
     """(the planner at the validated scale: the best mean completed sub-tasks on ``episodes``
     validation problems over :data:`GUIDANCE_GRID`, grown by :func:`grid_to_try`; {scale: that mean})."""

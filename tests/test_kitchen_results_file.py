@@ -66,3 +66,22 @@ def test_the_papers_ordering_on_our_numbers():
         for key, v in d.items():
             want = key.split(" - ")[0] if v["mean"] > 2 * v["se"] else key.split(" - ")[1] if v["mean"] < -2 * v["se"] else None
             assert v["resolved"] == want
+
+
+def test_the_grid_edge_file_reruns_exactly_the_choices_at_the_grids_top():
+    """results/kitchen-grid-edge-default.json: every pair whose validated scale was the top of the
+    main file's grid, trained again and validated on the grid grown by the rule (chapter 7)."""
+    edge = json.loads((RESULTS / "kitchen-grid-edge-default.json").read_text())
+    pairs = R.grid_edge_pairs(DIFFUSION)
+    assert sorted(pairs) == sorted((n, p) for n, e in edge["settings"].items() for p in e["planners"])
+    assert edge["grid_extensions"] == R.GRID_EXTENSIONS and edge["guidance_grid"] == DIFFUSION["guidance_grid"]
+    assert edge["episodes"] == DIFFUSION["episodes"] and edge["test_seed"] == DIFFUSION["test_seed"]
+    for name, e in edge["settings"].items():
+        assert e["optimal_length"] == DIFFUSION["settings"][name]["optimal_length"]    # the same test problems
+        for p, row in e["planners"].items():
+            val = {float(k): v for k, v in row["validation_completed"].items()}
+            tried, nxt = {}, R.grid_to_try({})
+            while nxt is not None:
+                tried[nxt] = val[nxt]
+                nxt = R.grid_to_try(tried)
+            assert set(tried) == set(val) and row["guidance"]["lambda_g"] == R.best_scale(val)

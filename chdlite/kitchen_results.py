@@ -163,6 +163,18 @@ def grid_to_try(scores: dict, grid: Sequence[float] = GUIDANCE_GRID, extensions:
     return None
 
 
+def rule_scales(scores: dict, grid: Sequence[float] = GUIDANCE_GRID, extensions: int = GRID_EXTENSIONS) -> list:
+    """The scales :func:`grid_to_try` asks for, replayed on recorded validation ``scores``; a
+    scale it asks for that the record lacks ends the list, so comparing it with the record's
+    scales shows both a missing and an extra one."""
+    tried = {}
+    while (scale := grid_to_try(tried, grid, extensions)) is not None:
+        if scale not in scores:
+            return [*tried, scale]
+        tried[scale] = scores[scale]
+    return list(tried)
+
+
 def grid_edge_pairs(results: dict) -> List[tuple]:
     """The (setting, planner) pairs of a results file whose validated scale is the top of the
     grid it searched (its ``guidance_grid`` grown ``grid_extensions`` times): the best scale may

@@ -37,12 +37,8 @@ def test_rows_agree_with_their_episodes_and_the_guidance_with_its_validation():
             if p in R.GUIDED:
                 val = {float(k): v for k, v in row["validation_completed"].items()}
                 # the scales tried are the grid's, grown exactly as the rule says (none missing, none extra)
-                tried, nxt = {}, R.grid_to_try({}, DIFFUSION["guidance_grid"], DIFFUSION.get("grid_extensions", 0))
-                while nxt is not None:
-                    assert nxt in val, (name, p, nxt)
-                    tried[nxt] = val[nxt]
-                    nxt = R.grid_to_try(tried, DIFFUSION["guidance_grid"], DIFFUSION.get("grid_extensions", 0))
-                assert set(tried) == set(val), (name, p, sorted(val))
+                rule = R.rule_scales(val, DIFFUSION["guidance_grid"], DIFFUSION.get("grid_extensions", 0))
+                assert sorted(rule) == sorted(val), (name, p, sorted(val))
                 best = R.best_scale(val)
                 assert row["guidance"]["lambda_g"] == best
                 if not p.startswith("bhd"):
@@ -80,8 +76,4 @@ def test_the_grid_edge_file_reruns_exactly_the_choices_at_the_grids_top():
         assert e["optimal_length"] == DIFFUSION["settings"][name]["optimal_length"]    # the same test problems
         for p, row in e["planners"].items():
             val = {float(k): v for k, v in row["validation_completed"].items()}
-            tried, nxt = {}, R.grid_to_try({})
-            while nxt is not None:
-                tried[nxt] = val[nxt]
-                nxt = R.grid_to_try(tried)
-            assert set(tried) == set(val) and row["guidance"]["lambda_g"] == R.best_scale(val)
+            assert sorted(R.rule_scales(val)) == sorted(val) and row["guidance"]["lambda_g"] == R.best_scale(val)

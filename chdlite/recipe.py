@@ -25,14 +25,15 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
+import gymnasium as gym
 import numpy as np
 import torch
 
 import chdlite
 from chdlite import coherence
-from chdlite.envs.maps import get_layout
+from chdlite.envs.maps import ENV_IDS, GOAL_CELLS, get_layout
 from chdlite import data as data_lib
-from chdlite.evaluation import ExpertPlanner, evaluate
+from chdlite.evaluation import ExpertPlanner, evaluate, expert_policy, rollout_policy
 from chdlite.isolation import BHD_GRID, choose
 from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
 from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
@@ -78,6 +79,11 @@ CANDIDATES = (
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k demonstration steps; training seed 1",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "data": {"n_steps": 400000},
       "seed": 1}),
+    # chapter 6's failure map: from the two farthest start cells the expert needs more steps
+    # than the plan's L = 15 x 31 + 1 = 466 states hold; 18 subgoals (L = 528) hold them, at the
+    # price of more states to spend from the nearer cells (not the paper's 16, Table 5)
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 18 subgoals",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "n_subgoals": 18}),
 )
 
 
@@ -236,6 +242,54 @@ def load(maze: str, budget: str = "default", folder: Optional[Path] = None) -> O
         res.setdefault("parts", []).append({"file": part.name, "commit": p["commit"], "dirty": p["dirty"],
                                             "command": p["command"]})
     return res
+
+
+def failures_by_distance(runs: Sequence[dict], maze: str) -> list:
+    """Where planners fail, by the start cell's distance to the maze's fixed goal.
+
+    runs: test records of planners scored on the *same* episodes (dicts with ``success`` [E] bool
+    and ``start_cells`` [E, 2], e.g. a candidate's ``test``). An episode counts once: its value is
+    the share of the runs that failed it, so the standard error is over episodes, not runs.
+    Returns one row per distance d (moves between free cells along the shortest path):
+    ``{"distance", "cells", "episodes", "failure", "failure_se", "share"}``, where ``share`` is
+    the part of all failures that starts at that distance."""
+    if not runs:
+        raise ValueError("failures_by_distance needs at least one run")
+    cells = np.asarray(runs[0]["start_cells"], dtype=np.int64)
+    for k, r in enumerate(runs):
+        if len(r["success"]) != len(cells) or not np.array_equal(r["start_cells"], cells):
+            raise ValueError(f"run {k} was scored on other episodes than run 0 (start cells differ)")
+    failed = 1.0 - np.mean([np.asarray(r["success"], dtype=np.float64) for r in runs], axis=0)   # [E]
+    layout = get_layout(maze)
+    dist = layout.distances_from(GOAL_CELLS[maze])
+    d = dist[cells[:, 0], cells[:, 1]]
+    total = failed.sum()
+    rows = []
+    for v in np.unique(d):
+        m = d == v
+        f = failed[m]
+        rows.append({"distance": int(v), "cells": sorted({tuple(map(int, c)) for c in cells[m]}),
+                     "episodes": int(m.sum()), "failure": float(f.mean()),
+                     "failure_se": float(f.std(ddof=1) / np.sqrt(f.size)) if f.size > 1 else float("nan"),
+                     "share": float(f.sum() / total) if total > 0 else 0.0})
+    return rows
+
+
+def expert_steps(maze: str, cells, seeds: Sequence[int] = (0, 1, 2)) -> dict:
+    """Steps the waypoint expert (``evaluation.expert_policy``, which made the demonstrations)
+    needs from each start cell to the maze's fixed goal: ``{cell: median over seeds}`` (-1 when
+    it never arrived within the episode)."""
+    goal = GOAL_CELLS[maze]
+    layout = get_layout(maze)
+    env = gym.make(ENV_IDS[maze])
+    out = {}
+    for cell in cells:
+        cell = layout.check_cell(tuple(int(v) for v in cell), "start cell")
+        steps = [rollout_policy(expert_policy(layout, goal, s), env, seed=s, reset_cell=cell,
+                                goal_cell=goal).first_success for s in seeds]
+        out[cell] = int(np.median(steps)) if min(steps) > 0 else -1
+    env.close()
+    return out
 
 
 def table(res) -> str:

@@ -94,3 +94,38 @@ def test_only_needs_its_own_out_file_and_a_known_candidate(capsys, tmp_path):
             recipe.main(argv)
         assert message in capsys.readouterr().err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_failures_by_distance_counts_each_episode_once_and_groups_by_maze_distance():
+    # U-maze, goal (1, 1): (1, 2) is 1 move away, (1, 3) 2, (3, 1) 6
+    cells = [[1, 2], [1, 3], [1, 3], [3, 1]]
+    runs = [{"success": [True, False, True, False], "start_cells": cells},
+            {"success": [True, False, False, False], "start_cells": cells}]
+    rows = recipe.failures_by_distance(runs, "umaze")
+    by = {r["distance"]: r for r in rows}
+    assert sorted(by) == [1, 2, 6]
+    assert by[1]["failure"] == 0.0 and by[1]["episodes"] == 1
+    # episode 2 failed in both runs (1.0), episode 3 in one of two (0.5): mean 0.75 over 2 episodes
+    assert by[2]["failure"] == 0.75 and by[2]["cells"] == [(1, 3)]
+    assert np.isclose(by[2]["failure_se"], np.std([1.0, 0.5], ddof=1) / np.sqrt(2))
+    assert by[6]["failure"] == 1.0
+    # shares of all failures: 1.5 of 2.5 start 2 moves away, 1 of 2.5 six moves away
+    assert np.isclose(by[2]["share"], 0.6) and np.isclose(by[6]["share"], 0.4)
+    assert np.isclose(sum(r["share"] for r in rows), 1.0)
+
+
+def test_failures_by_distance_refuses_runs_on_other_episodes():
+    a = {"success": [True, False], "start_cells": [[1, 2], [1, 3]]}
+    b = {"success": [True, False], "start_cells": [[1, 3], [1, 2]]}
+    with pytest.raises(ValueError, match="other episodes"):
+        recipe.failures_by_distance([a, b], "umaze")
+    with pytest.raises(ValueError, match="at least one run"):
+        recipe.failures_by_distance([], "umaze")
+
+
+def test_expert_steps_grow_with_the_distance_to_the_goal():
+    steps = recipe.expert_steps("umaze", [(1, 2), (3, 1)], seeds=(0,))
+    assert set(steps) == {(1, 2), (3, 1)}
+    assert 0 < steps[(1, 2)] < steps[(3, 1)]
+    with pytest.raises(ValueError, match="start cell"):
+        recipe.expert_steps("umaze", [(0, 0)])      # a wall

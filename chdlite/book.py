@@ -4,7 +4,8 @@ What it sets, and prints when imported:
 
 * the imports the chapters share: ``math``, ``time``, ``json``, ``pathlib``, ``numpy as np``,
   ``torch``, ``matplotlib.pyplot as plt``, ``chdlite`` and from it ``configs``, ``data_lib``
-  (``chdlite.data``), ``diagrams``, ``evaluate``, ``get_layout``, ``draw_maze``;
+  (``chdlite.data``), ``windows_lib`` (``chdlite.windows``), ``diagrams``, ``evaluate``,
+  ``get_layout``, ``draw_maze``;
 * one torch thread for planning (``torch.set_num_threads(1)``): two OpenMP threads on a busy
   2-core machine can run many times slower than one. Training picks its own count
   (``chdlite.training.train_threads``);
@@ -39,13 +40,14 @@ import torch
 import chdlite
 from chdlite import configs, diagrams
 from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite.envs import get_layout
 from chdlite.evaluation import evaluate
 from chdlite.plotting import draw_maze
 from chdlite.workers import EVAL_PROCESSES_ENV, TRAIN_PROCESSES_ENV, eval_processes, train_processes
 
 __all__ = ["json", "math", "pathlib", "time", "plt", "np", "torch", "chdlite", "configs", "diagrams",
-           "data_lib", "get_layout", "evaluate", "draw_maze", "BUDGET", "REPO", "CHAPTER_START", "load_solutions"]
+           "data_lib", "windows_lib", "get_layout", "evaluate", "draw_maze", "BUDGET", "REPO", "CHAPTER_START", "load_solutions"]
 
 torch.set_num_threads(1)
 os.environ.setdefault(TRAIN_PROCESSES_ENV, str(max(1, min(3, os.cpu_count() or 1))))

@@ -21,7 +21,7 @@ from typing import Tuple
 import numpy as np
 import torch
 
-from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite.bits import N_BITS, from_bits, to_bits
 from chdlite.envs import kitchen_domain as kd
 from chdlite.envs.kitchen import SETTINGS
@@ -42,7 +42,7 @@ def layout_for(cfg) -> Layout:
     return kitchen_layout() if isinstance(cfg.data, KitchenDataConfig) else MAZE
 
 
-def for_config(cfg, normalizer: data_lib.Normalizer):
+def for_config(cfg, normalizer: windows_lib.Normalizer):
     """The domain a config plans in: a :class:`KitchenDomain` for a ``KitchenDataConfig``, else a
     :class:`MazeDomain` of ``cfg.data.maze`` with the model's normaliser."""
     if isinstance(cfg.data, KitchenDataConfig):
@@ -50,9 +50,9 @@ def for_config(cfg, normalizer: data_lib.Normalizer):
     return MazeDomain(cfg.data.maze, normalizer)
 
 
-def state_normalizer(normalizer: data_lib.Normalizer) -> data_lib.Normalizer:
+def state_normalizer(normalizer: windows_lib.Normalizer) -> windows_lib.Normalizer:
     """The state part (first :data:`STATE_DIM` dimensions) of a transition normaliser."""
-    return data_lib.Normalizer(normalizer.mins[:STATE_DIM], normalizer.maxs[:STATE_DIM])
+    return windows_lib.Normalizer(normalizer.mins[:STATE_DIM], normalizer.maxs[:STATE_DIM])
 
 
 class MazeDomain:
@@ -74,7 +74,7 @@ class MazeDomain:
 
     layout = MAZE
 
-    def __init__(self, maze, normalizer: data_lib.Normalizer):
+    def __init__(self, maze, normalizer: windows_lib.Normalizer):
         self.maze: MazeLayout = get_layout(maze)
         if normalizer.dim != TRANSITION_DIM:
             raise ValueError(f"a maze planner's normaliser must cover {TRANSITION_DIM} dimensions "
@@ -127,7 +127,7 @@ class MazeDomain:
         frames, lists of those shapes, when given)."""
         states, actions = self.decode(join_segments(tau_x, n_segments)[0])
         h = tau_x.shape[1]
-        info = dict(info, subgoal_index=data_lib.subgoal_indices(tau_g.shape[1], h),
+        info = dict(info, subgoal_index=windows_lib.subgoal_indices(tau_g.shape[1], h),
                     segments=self.normalizer.unnormalize(tau_x.cpu().numpy()))      # [N, h, 6], unjoined
         if frames_g is not None:
             info["subgoal_frames"] = self.decode_states(torch.cat(frames_g))

@@ -58,7 +58,7 @@ def sample_with_round(planner, obs, goal_xy, seed: int, round_fn: Callable):
 def tiny_planner(seed: int = 0, **fields):
     """An untrained CHD planner of the U-maze's registered config with small networks, T = 6 and
     guidance at every level (its plans depend on every term of a round)."""
-    from chdlite import configs, data as data_lib
+    from chdlite import configs, windows as windows_lib
     from chdlite.classifiers import build_classifier
     from chdlite.planners import chd
 
@@ -70,7 +70,7 @@ def tiny_planner(seed: int = 0, **fields):
     torch.manual_seed(seed)
     hl, ll, _ = chd.build(cfg)
     classifiers = {m: build_classifier(cfg, m).eval() for m in ("segment",)}
-    norm = data_lib.Normalizer(mins=[-1.0, -1.0, -5.0, -5.0, -1.0, -1.0], maxs=[4.0, 4.0, 5.0, 5.0, 1.0, 1.0])
+    norm = windows_lib.Normalizer(mins=[-1.0, -1.0, -5.0, -5.0, -1.0, -1.0], maxs=[4.0, 4.0, 5.0, 5.0, 1.0, 1.0])
     return chd.CHDPlanner(cfg, hl, ll, norm, classifiers)
 
 

@@ -32,7 +32,7 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite import rewards
 from chdlite.configs import DiffuserConfig
 from chdlite.diffusion import GaussianDiffusion
@@ -84,7 +84,7 @@ def noisy_value_inputs(cfg: DiffuserConfig, vcfg: FlatValueConfig, d: GaussianDi
     a level t ~ U{0..T}, their start and goal kept clean as the sampler inpaints them, and the
     scaled return -k* / (H - 1) of the clean window."""
     idx = torch.randint(0, len(windows.starts), (B,), generator=g).numpy()
-    rows = data_lib.stack_window(windows.demos, windows.starts[idx], cfg.horizon)            # raw units
+    rows = windows_lib.stack_window(windows.demos, windows.starts[idx], cfg.horizon)            # raw units
     R = -rewards.steps_to_goal(rows, vcfg.reward_threshold).astype(np.float32)
     x0 = torch.as_tensor(windows.normalizer.normalize(rows), dtype=torch.float32)
     t = torch.randint(0, d.T + 1, (B,), generator=g)

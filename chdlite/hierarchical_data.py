@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite import rewards as rewards_lib     # HierData has a method named rewards
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.guidance import Inpaint
@@ -163,7 +164,7 @@ def plan_endpoint_condition(start: Tensor, goal: Tensor, n_segments: int, h: int
 
 
 # ----------------------------------------------------------------------------- the data
-def hier_data(cfg, normalizer: Optional[data_lib.Normalizer] = None):
+def hier_data(cfg, normalizer: Optional[windows_lib.Normalizer] = None):
     """The data source of a config: :class:`HierData` for a maze, ``KitchenHierData`` for the
     kitchen (whose config's ``data`` is a ``KitchenDataConfig``; its bits need no normaliser)."""
     make = getattr(cfg.data, "hier_data", None)
@@ -192,18 +193,18 @@ class HierData:
 
     layout = MAZE
 
-    def __init__(self, cfg, normalizer: Optional[data_lib.Normalizer] = None):
+    def __init__(self, cfg, normalizer: Optional[windows_lib.Normalizer] = None):
         self.cfg = cfg
         demos = data_lib.demonstrations(maze=cfg.data.maze, n_steps=cfg.data.n_steps, seed=cfg.data.seed,
                                         action_noise=cfg.data.action_noise, world=cfg.data.world)
         raw = transitions(demos)
         # a given normaliser (a trained model's) scales held-out data as that model saw its own
-        self.normalizer = normalizer if normalizer is not None else data_lib.Normalizer().fit(raw)
+        self.normalizer = normalizer if normalizer is not None else windows_lib.Normalizer().fit(raw)
         self.stream = torch.as_tensor(self.normalizer.normalize(raw), dtype=torch.float32)
         self.raw = raw
         self.K, self.h, self.N, self.L = cfg.n_subgoals, cfg.h, cfg.n_segments, cfg.plan_length
-        self.starts = data_lib.hierarchical_windows(demos, self.K, self.h)
-        self.sub_index = torch.as_tensor(data_lib.subgoal_indices(self.K, self.h))
+        self.starts = windows_lib.hierarchical_windows(demos, self.K, self.h)
+        self.sub_index = torch.as_tensor(windows_lib.subgoal_indices(self.K, self.h))
 
     def draw_starts(self, B: int, g: torch.Generator) -> np.ndarray:
         return self.starts[torch.randint(0, len(self.starts), (B,), generator=g).numpy()]
@@ -218,7 +219,7 @@ class HierData:
 
     def all_segments(self, s: np.ndarray) -> Tensor:
         """All N segments of the windows at starts s [B]: [B, N, h, 6]."""
-        return data_lib.hierarchical_split(self.windows(s), self.K, self.h)[1]
+        return windows_lib.hierarchical_split(self.windows(s), self.K, self.h)[1]
 
     def rewards(self, s: np.ndarray, target: Optional[str] = None) -> np.ndarray:
         """Segment rewards [B, N] of the raw windows at starts s (``rewards.segment_rewards`` with

@@ -139,7 +139,7 @@ class TokenPlan:
 def identity_normalizer(dim: int):
     """Analog bits already lie in {-1, 1}: a min-max normaliser over [-1, 1] leaves them as they
     are (the checkpoints of every planner carry a normaliser; the kitchen's is this one)."""
-    from chdlite.data import Normalizer
+    from chdlite.windows import Normalizer
     return Normalizer(-np.ones(dim), np.ones(dim))
 
 

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 import chdlite
-from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite.envs.maps import get_layout
 from chdlite.guidance import in_guidance_window
 from chdlite.classifiers import build_classifier
@@ -48,7 +48,7 @@ def start_goal(maze: str):
 
 def _normalizer():
     # a plausible maze range: untrained planners only need some scaling to plan
-    return data_lib.Normalizer(mins=[-6.0, -5.0, -5.0, -5.0, -1.0, -1.0], maxs=[6.0, 5.0, 5.0, 5.0, 1.0, 1.0])
+    return windows_lib.Normalizer(mins=[-6.0, -5.0, -5.0, -5.0, -1.0, -1.0], maxs=[6.0, 5.0, 5.0, 5.0, 1.0, 1.0])
 
 
 def untrained(cfg_flat, cfg_bhd, cfg_chd):

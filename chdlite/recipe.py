@@ -32,7 +32,7 @@ import torch
 import chdlite
 from chdlite import coherence
 from chdlite.envs.maps import ENV_IDS, GOAL_CELLS, get_layout
-from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite.evaluation import ExpertPlanner, evaluate, expert_policy, rollout_policy
 from chdlite.isolation import BHD_GRID, choose
 from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
@@ -104,7 +104,7 @@ class ExpertSubgoals:
         cfg = bhd_planner.cfg
         self.bhd = bhd_planner
         self.expert = ExpertPlanner(get_layout(cfg.data.maze), horizon=cfg.plan_length)
-        self.index = data_lib.subgoal_indices(cfg.n_subgoals, cfg.h)
+        self.index = windows_lib.subgoal_indices(cfg.n_subgoals, cfg.h)
 
     def plan(self, obs, goal_xy, seed: int = 0):
         states = self.expert.plan(obs, goal_xy, seed).states

@@ -1,7 +1,7 @@
 """The segment rewards of BHD's and CHD's classifiers (App. E.1 and App. D.4), from raw windows.
 
 A window is L = (K - 1)(h - 1) + 1 consecutive demonstration rows in env units (x, y first), cut
-into K subgoals and K - 1 segments of h states by :func:`chdlite.data.hierarchical_split`; its
+into K subgoals and K - 1 segments of h states by :func:`chdlite.windows.hierarchical_split`; its
 goal is its last (x, y). Every reward here is minus a number of steps (0 is best);
 :func:`steps_to_goal` returns the count itself.
 
@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from chdlite.data import as_numpy, hierarchical_length, subgoal_indices
+from chdlite.windows import as_numpy, hierarchical_length, subgoal_indices
 
 REWARD_THRESHOLD = 0.5
 """A plan 'has reached' its goal within this distance (D4RL's sparse-reward radius)."""

@@ -1,4 +1,5 @@
-"""Demonstrations: the D4RL recipe, the checked file format, the cache, normaliser and windows."""
+"""Demonstrations (chdlite.data): the D4RL recipe, the checked file format, the cache; the
+normaliser and the windows cut from them (chdlite.windows)."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,8 +8,9 @@ import torch
 
 from chdlite import cache
 from chdlite.data import (ARRIVAL_DISTANCE, ARRIVAL_SPEED, FORMAT_VERSION, DatasetError,
-                          Demonstrations, Normalizer, demonstrations, generate_demonstrations,
-                          load_demonstrations, save_demonstrations, stack_window, windows)
+                          Demonstrations, demonstrations, generate_demonstrations,
+                          load_demonstrations, save_demonstrations)
+from chdlite.windows import Normalizer, stack_window, windows
 from chdlite.envs import get_layout
 
 

@@ -9,6 +9,7 @@ from torch import nn
 
 import chdlite
 from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite import rewards
 from chdlite import classifiers, diagnostics, hierarchical_data
 from chdlite.concurrency import Concurrent
@@ -50,9 +51,9 @@ def _line_window(K, h):
 
 
 def test_split_shares_endpoints_and_takes_boundary_states():
-    assert data_lib.hierarchical_length(5, 32) == 125 and data_lib.hierarchical_length(16, 32) == 466
+    assert windows_lib.hierarchical_length(5, 32) == 125 and windows_lib.hierarchical_length(16, 32) == 466
     w = _line_window(4, 5)                      # L = 13
-    tau_g, tau_x = data_lib.hierarchical_split(w, 4, 5)
+    tau_g, tau_x = windows_lib.hierarchical_split(w, 4, 5)
     assert tau_g.shape == (4, 4) and tau_x.shape == (3, 5, 6)
     np.testing.assert_array_equal(tau_g[:, 0], [0, 4, 8, 12])            # first = start, last = goal
     for i in range(3):
@@ -60,18 +61,18 @@ def test_split_shares_endpoints_and_takes_boundary_states():
         np.testing.assert_array_equal(tau_x[i, 0, :4], tau_g[i])            # segment i: g_i ...
         np.testing.assert_array_equal(tau_x[i, -1, :4], tau_g[i + 1])       # ... to g_{i+1}, inclusive
     # batched, numpy and torch alike; and the joined segments give the window back
-    tg, tx = data_lib.hierarchical_split(torch.as_tensor(np.stack([w, w + 1])), 4, 5)
+    tg, tx = windows_lib.hierarchical_split(torch.as_tensor(np.stack([w, w + 1])), 4, 5)
     assert tg.shape == (2, 4, 4) and tx.shape == (2, 3, 5, 6)
     np.testing.assert_array_equal(hierarchical_data.join_segments(tx.reshape(6, 5, 6), 3)[1].numpy(), w + 1)
     with pytest.raises(ValueError, match="shape"):
-        data_lib.hierarchical_split(w[:-1], 4, 5)
+        windows_lib.hierarchical_split(w[:-1], 4, 5)
 
 
 def test_hierarchical_windows_on_a_stream(cache):
     demos = data_lib.demonstrations(maze="umaze", n_steps=3000, seed=0, progress=False)
-    starts = data_lib.hierarchical_windows(demos, K, h)
+    starts = windows_lib.hierarchical_windows(demos, K, h)
     assert starts[0] == 0 and starts[-1] == 3000 - L and len(starts) == 3000 - L + 1
-    w, tau_g, tau_x = data_lib.stack_hierarchical(demos, starts[[0, 7]], K, h)
+    w, tau_g, tau_x = windows_lib.stack_hierarchical(demos, starts[[0, 7]], K, h)
     assert w.shape == (2, L, 6) and tau_g.shape == (2, K, 4) and tau_x.shape == (2, K - 1, h, 6)
     np.testing.assert_array_equal(tau_g[1, 1], demos.observations[7 + h - 1])
 

@@ -9,7 +9,7 @@ import torch
 import chdlite
 from chdlite import configs
 from chdlite.configs import HierConfig
-from chdlite.data import Normalizer
+from chdlite.windows import Normalizer
 from chdlite.domain import MazeDomain
 from chdlite.planners import bhd, chd, diffuser, jdm
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import chdlite
-from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite import rewards
 from chdlite import diffuser_recipe as dr
 from chdlite import flat_value as fv
@@ -35,7 +35,7 @@ def test_value_targets_are_the_clean_windows_steps_to_goal(tiny):
     x_t, t, target = fv.noisy_value_inputs(cfg, TINY_VALUE, d, windows, 32, g)
     # the same draw again, to recover the windows the batch used
     idx = torch.randint(0, len(windows.starts), (32,), generator=torch.Generator().manual_seed(0)).numpy()
-    rows = data_lib.stack_window(windows.demos, windows.starts[idx], cfg.horizon)
+    rows = windows_lib.stack_window(windows.demos, windows.starts[idx], cfg.horizon)
     want = -rewards.steps_to_goal(rows) / (cfg.horizon - 1)
     np.testing.assert_allclose(target.numpy(), want, rtol=1e-6)
     assert x_t.shape == (32, cfg.horizon, MAZE.row_dim) and t.min() >= 0 and t.max() <= cfg.n_diffusion_steps

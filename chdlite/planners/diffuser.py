@@ -18,6 +18,7 @@ from typing import Callable, Optional
 import torch
 
 from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite.configs import DiffuserConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import MAZE, for_config, layout_for, transitions
@@ -89,7 +90,7 @@ class DiffuserPlanner:
     """
 
     def __init__(self, cfg: DiffuserConfig, net: TemporalUnet, diffusion: GaussianDiffusion,
-                 normalizer: "data_lib.Normalizer", history: Optional[dict] = None, checkpoint: Optional[dict] = None):
+                 normalizer: "windows_lib.Normalizer", history: Optional[dict] = None, checkpoint: Optional[dict] = None):
         self.cfg, self.net, self.diffusion, self.normalizer = cfg, net.eval(), diffusion, normalizer
         self.device = next(net.parameters()).device
         self.domain = for_config(cfg, normalizer)
@@ -151,7 +152,7 @@ class DiffuserPlanner:
         else:
             state = payload["ema" if use_ema else "state"]["net"]
         net.load_state_dict(state)
-        normalizer = data_lib.Normalizer.from_state_dict(payload["extra"]["normalizer"])
+        normalizer = windows_lib.Normalizer.from_state_dict(payload["extra"]["normalizer"])
         return cls(cfg, net, diffusion, normalizer, history=payload["extra"].get("history"), checkpoint=payload)
 
     def snapshots(self):
@@ -166,8 +167,8 @@ def training_data(cfg):
     """Demonstrations, the fitted normaliser and the valid window starts for a config."""
     demos = data_lib.demonstrations(maze=cfg.data.maze, n_steps=cfg.data.n_steps, seed=cfg.data.seed,
                                     action_noise=cfg.data.action_noise, world=cfg.data.world)
-    normalizer = data_lib.Normalizer().fit(transitions(demos))
-    starts = data_lib.windows(demos, cfg.horizon)
+    normalizer = windows_lib.Normalizer().fit(transitions(demos))
+    starts = windows_lib.windows(demos, cfg.horizon)
     return demos, normalizer, starts
 
 
@@ -181,7 +182,7 @@ class MazeWindows:
     def batch(self, B: int, g: torch.Generator):
         """(x0 [B, H, 6], start [B, 4], goal [B, 4]), normalised: the windows' own two ends."""
         idx = torch.randint(0, len(self.starts), (B,), generator=g).numpy()
-        rows = data_lib.stack_window(self.demos, self.starts[idx], self.cfg.horizon)
+        rows = windows_lib.stack_window(self.demos, self.starts[idx], self.cfg.horizon)
         x0 = torch.as_tensor(self.normalizer.normalize(rows), dtype=torch.float32)
         st = MAZE.row_states
         return x0, x0[:, 0, st], x0[:, -1, st]

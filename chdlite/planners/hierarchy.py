@@ -18,7 +18,7 @@ from typing import Callable, Dict, Optional, Tuple
 import torch
 from torch import nn
 
-from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite.classifiers import build_classifier, hl_log_p, train_classifier
 from chdlite.concurrency import trace_network
 from chdlite.configs import HierConfig
@@ -201,7 +201,7 @@ def modules_from_payloads(cfg: HierConfig, payloads: dict, use_ema: bool = True)
         if k.startswith("classifier-") and p is not None:
             mode = k[len("classifier-"):]
             classifiers[mode] = load_module(build_classifier(cfg, mode), p, "classifier", use_ema)
-    normalizer = data_lib.Normalizer.from_state_dict(payloads["hl"]["extra"]["normalizer"])
+    normalizer = windows_lib.Normalizer.from_state_dict(payloads["hl"]["extra"]["normalizer"])
     for k, p in payloads.items():
         if p is not None and p["extra"]["normalizer"] != payloads["hl"]["extra"]["normalizer"]:
             raise ValueError(f"component {k!r} was trained with another normaliser than the HL")

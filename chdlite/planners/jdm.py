@@ -19,7 +19,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from chdlite import data as data_lib
+from chdlite import windows as windows_lib
 from chdlite.configs import JDMConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import STATE_DIM, TRANSITION_DIM, MazeDomain
@@ -90,7 +90,7 @@ class JDMPlanner:
         state = payload["ema" if use_ema else "state"]
         hl.load_state_dict(state["hl"])
         ll.load_state_dict(state["ll"])
-        normalizer = data_lib.Normalizer.from_state_dict(payload["extra"]["normalizer"])
+        normalizer = windows_lib.Normalizer.from_state_dict(payload["extra"]["normalizer"])
         return cls(cfg, hl, ll, diffusion, normalizer, history=payload["extra"].get("history"), checkpoint=payload)
 
 
@@ -102,7 +102,7 @@ def _train(cfg: JDMConfig, progress: bool = True) -> dict:
 
     def loss_fn(step, g):
         idx = torch.randint(0, len(starts), (cfg.batch_size,), generator=g).numpy()
-        x0 = torch.as_tensor(normalizer.normalize(data_lib.stack_window(demos, starts[idx], cfg.horizon)),
+        x0 = torch.as_tensor(normalizer.normalize(windows_lib.stack_window(demos, starts[idx], cfg.horizon)),
                              dtype=torch.float32)
         g0 = x0[:, index, :STATE_DIM]                      # tau^g_0: states on the trajectory
         B = x0.shape[0]

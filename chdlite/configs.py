@@ -514,7 +514,7 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
 # longer weight average (hl_ema_decay=0.9995). Twice the demonstrations (a later row too) scored
 # 92 % on the isolation table's test episodes against this recipe's 87 %, a gain under two
 # standard errors, and is not registered: the validation episodes, which choose, do not single
-# it out (chapter 6), and the data would change every Large model, the flat Diffuser's included.
+# it out (appendix A2), and the data would change every Large model, the flat Diffuser's included.
 # Only the HL's key changes: the LL and the classifiers are the shared recipe's.
 HL_RECIPES = {"large": {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000}}
 

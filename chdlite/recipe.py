@@ -79,7 +79,7 @@ CANDIDATES = (
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k demonstration steps; training seed 1",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "data": {"n_steps": 400000},
       "seed": 1}),
-    # chapter 6's failure map: from the two farthest start cells the expert needs more steps
+    # appendix A2's failure map: from the two farthest start cells the expert needs more steps
     # than the plan's L = 15 x 31 + 1 = 466 states hold; 18 subgoals (L = 528) hold them, at the
     # price of more states to spend from the nearer cells (not the paper's 16, Table 5)
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 18 subgoals",
@@ -88,7 +88,7 @@ CANDIDATES = (
 
 
 # BHD's HL classifier scale grids: the isolation table's, and the same with the classifier off.
-# Chapter 6's recipe section shows why the second exists: on the Large maze the HL classifier
+# Appendix A2 shows why the second exists: on the Large maze the HL classifier
 # at scale 1 puts more subgoals inside walls than no classifier does.
 GRIDS = {"isolation": BHD_GRID, "with-unguided": ({"classifier": "none"},) + tuple(BHD_GRID)}
 

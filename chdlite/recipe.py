@@ -252,7 +252,8 @@ def failures_by_distance(runs: Sequence[dict], maze: str) -> list:
     the share of the runs that failed it, so the standard error is over episodes, not runs.
     Returns one row per distance d (moves between free cells along the shortest path):
     ``{"distance", "cells", "episodes", "failure", "failure_se", "share"}``, where ``share`` is
-    the part of all failures that starts at that distance."""
+    the part of all failures that starts at that distance (``failure_se`` is NaN for a single
+    episode)."""
     if not runs:
         raise ValueError("failures_by_distance needs at least one run")
     cells = np.asarray(runs[0]["start_cells"], dtype=np.int64)
@@ -276,9 +277,9 @@ def failures_by_distance(runs: Sequence[dict], maze: str) -> list:
 
 
 def expert_steps(maze: str, cells, seeds: Sequence[int] = (0, 1, 2)) -> dict:
-    """Steps the waypoint expert (``evaluation.expert_policy``, which made the demonstrations)
-    needs from each start cell to the maze's fixed goal: ``{cell: median over seeds}`` (-1 when
-    it never arrived within the episode)."""
+    """Steps the waypoint expert needs from each start cell to the maze's fixed goal
+    (``evaluation.expert_policy``: the demonstrations' expert without their action noise):
+    ``{cell: median over seeds}`` (-1 when it never arrived within the episode)."""
     goal = GOAL_CELLS[maze]
     layout = get_layout(maze)
     env = gym.make(ENV_IDS[maze])

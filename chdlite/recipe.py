@@ -244,13 +244,20 @@ def load(maze: str, budget: str = "default", folder: Optional[Path] = None) -> O
     return res
 
 
+def start_distances(start_cells, maze: str) -> np.ndarray:
+    """Each start cell's distance to the maze's fixed goal, in moves between free cells along the
+    shortest path: ``start_cells`` [E, 2] -> [E] int64."""
+    cells = np.asarray(start_cells, dtype=np.int64).reshape(-1, 2)
+    return get_layout(maze).distances_from(GOAL_CELLS[maze])[cells[:, 0], cells[:, 1]]
+
+
 def failures_by_distance(runs: Sequence[dict], maze: str) -> list:
     """Where planners fail, by the start cell's distance to the maze's fixed goal.
 
     runs: test records of planners scored on the *same* episodes (dicts with ``success`` [E] bool
     and ``start_cells`` [E, 2], e.g. a candidate's ``test``). An episode counts once: its value is
     the share of the runs that failed it, so the standard error is over episodes, not runs.
-    Returns one row per distance d (moves between free cells along the shortest path):
+    Returns one row per distance d (:func:`start_distances`):
     ``{"distance", "cells", "episodes", "failure", "failure_se", "share"}``, where ``share`` is
     the part of all failures that starts at that distance (``failure_se`` is NaN for a single
     episode)."""
@@ -261,9 +268,7 @@ def failures_by_distance(runs: Sequence[dict], maze: str) -> list:
         if len(r["success"]) != len(cells) or not np.array_equal(r["start_cells"], cells):
             raise ValueError(f"run {k} was scored on other episodes than run 0 (start cells differ)")
     failed = 1.0 - np.mean([np.asarray(r["success"], dtype=np.float64) for r in runs], axis=0)   # [E]
-    layout = get_layout(maze)
-    dist = layout.distances_from(GOAL_CELLS[maze])
-    d = dist[cells[:, 0], cells[:, 1]]
+    d = start_distances(cells, maze)
     total = failed.sum()
     rows = []
     for v in np.unique(d):

@@ -112,6 +112,7 @@ def test_failures_by_distance_counts_each_episode_once_and_groups_by_maze_distan
     # shares of all failures: 1.5 of 2.5 start 2 moves away, 1 of 2.5 six moves away
     assert np.isclose(by[2]["share"], 0.6) and np.isclose(by[6]["share"], 0.4)
     assert np.isclose(sum(r["share"] for r in rows), 1.0)
+    assert recipe.start_distances(cells, "umaze").tolist() == [1, 2, 2, 6]
 
 
 def test_failures_by_distance_refuses_runs_on_other_episodes():

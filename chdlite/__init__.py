@@ -10,6 +10,7 @@ Importing the package registers the Gymnasium ids ``chdlite/PymunkMaze-{UMaze,Me
 and ``chdlite/Kitchen-{Easy,Medium,Hard}-v0`` (the toy kitchen, ``chdlite.envs.kitchen``).
 """
 from chdlite import configs, envs  # noqa: F401  (envs registers the Gymnasium ids)
+from chdlite import hier_configs  # noqa: F401  (registers the mazes' BHD and CHD configs)
 from chdlite import kitchen_configs  # noqa: F401  (registers the kitchen's diffusion configs)
 from chdlite.evaluation import evaluate  # noqa: F401
 from chdlite.planners.base import Plan, Planner  # noqa: F401

@@ -398,7 +398,7 @@ class FakeSweepPlanner:
         self.calls = [] if calls is None else calls
 
     def with_options(self, *, progress: bool = False, **kw) -> "FakeSweepPlanner":
-        from chdlite.configs import HierConfig
+        from chdlite.hier_configs import HierConfig
 
         bad = set(kw) - set(HierConfig.SAMPLING_FIELDS)
         if bad:

@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from chdlite.configs import DiffuserConfig, HierConfig, get, register
+from chdlite.configs import DiffuserConfig, get, register
+from chdlite.hier_configs import HierConfig
 from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, TASKS
 from chdlite.kitchen_data import KitchenDataConfig
 

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 import chdlite
-from chdlite import coherence
+from chdlite import coherence, hier_configs
 from chdlite.envs.maps import ENV_IDS, GOAL_CELLS, get_layout
 from chdlite import windows as windows_lib
 from chdlite.evaluation import ExpertPlanner, evaluate, expert_policy, rollout_policy
@@ -115,12 +115,12 @@ class ExpertSubgoals:
 
 
 def starting_point(maze: str, budget: str = "default") -> dict:
-    """The fields that undo the maze's own HL recipe (``configs.HL_RECIPES``): the candidates
+    """The fields that undo the maze's own HL recipe (``hier_configs.HL_RECIPES``): the candidates
     change the shared CPU recipe of ``bhd-<maze>``, not the registered Large recipe they led to."""
     if budget != "default":
         return {}
-    fields = chdlite.configs.HierConfig.__dataclass_fields__
-    return {k: fields[k].default for k in chdlite.configs.HL_RECIPES.get(maze, {})}
+    fields = hier_configs.HierConfig.__dataclass_fields__
+    return {k: fields[k].default for k in hier_configs.HL_RECIPES.get(maze, {})}
 
 
 def plans_with_subgoal_in_wall(coh) -> float:

@@ -355,7 +355,7 @@ def _check_run_args(jobs, episodes, seed, methods, chd_options, ablations):
         raise ValueError(f"methods repeat: {list(methods)}")
     if (chd_options or ablations) and "chd" not in methods:
         raise ValueError("CHD options and ablations need 'chd' among the methods")
-    from chdlite.configs import HierConfig
+    from chdlite.hier_configs import HierConfig
 
     bad = sorted(set(chd_options) - set(HierConfig.SAMPLING_FIELDS))
     if bad:
@@ -398,7 +398,7 @@ def _parse_value(field, text: str):
 def parse_chd_options(items: Sequence[str], budget: str = "default") -> dict:
     """``["key=value", ...]`` -> typed CHD sampling fields, validated by building the config."""
     from chdlite import configs
-    from chdlite.configs import HierConfig
+    from chdlite.hier_configs import HierConfig
 
     fields = {f.name: f for f in dataclasses.fields(HierConfig)}
     out = {}

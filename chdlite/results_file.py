@@ -163,12 +163,12 @@ def config_drift(results, budget: Optional[str] = None) -> List[Tuple[str, str, 
     and a field the file does not record left out where today's value is that field's default
     (new fields keep the old behaviour by default). Empty when the file matches the code's
     defaults at ``budget`` (default: the file's own)."""
-    from chdlite import configs
+    from chdlite import configs, hier_configs
 
     if isinstance(results, (str, os.PathLike)):
         results = load(results)
     budget = budget or results.get("budget") or "default"
-    skip = set(configs.HierConfig.SAMPLING_FIELDS) | {"name", "budget"}
+    skip = set(hier_configs.HierConfig.SAMPLING_FIELDS) | {"name", "budget"}
     out = []
     for r in results["runs"]:
         if r["method"] not in BASE_METHODS or not isinstance(r.get("config"), dict):

@@ -8,7 +8,7 @@ import torch
 
 import chdlite
 from chdlite import configs
-from chdlite.configs import HierConfig
+from chdlite.hier_configs import HierConfig
 from chdlite.windows import Normalizer
 from chdlite.domain import MazeDomain
 from chdlite.planners import bhd, chd, diffuser, jdm

@@ -52,7 +52,7 @@ def test_the_grid_with_the_classifier_off_shares_its_validation_evaluations_with
 
 def test_large_hl_recipe_changes_only_the_hl_and_the_search_starts_from_the_shared_recipe():
     import chdlite
-    from chdlite.configs import HL_RECIPES
+    from chdlite.hier_configs import HL_RECIPES
     registered = chdlite.configs.get("bhd-large", "default")
     start = chdlite.configs.get("bhd-large", "default", **recipe.starting_point("large"))
     for k, v in HL_RECIPES["large"].items():

@@ -12,7 +12,7 @@ import pytest
 from chdlite import records
 from chdlite import results as R
 from chdlite import results_file      # where resumable looks up config_drift
-from chdlite.configs import HierConfig
+from chdlite.hier_configs import HierConfig
 from chdlite.planners.base import Plan
 
 UMAZE = "chdlite/PymunkMaze-UMaze-v0"

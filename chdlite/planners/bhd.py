@@ -19,7 +19,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from chdlite.configs import HierConfig
+from chdlite.hier_configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import STATE_DIM     # given subgoals are a maze experiment (chapter 4)
 from chdlite.guidance import ValueGuide

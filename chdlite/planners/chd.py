@@ -51,7 +51,7 @@ import torch
 
 from chdlite.classifiers import coupled_log_p, log_p_gradients
 from chdlite.concurrency import Concurrent
-from chdlite.configs import HierConfig
+from chdlite.hier_configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion, Posterior
 from chdlite.guidance import Inpaint, ValueGuide, in_guidance_window
 from chdlite.hierarchical_data import with_segment_endpoints

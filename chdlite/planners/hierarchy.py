@@ -21,7 +21,7 @@ from torch import nn
 from chdlite import windows as windows_lib
 from chdlite.classifiers import build_classifier, hl_log_p, train_classifier
 from chdlite.concurrency import trace_network
-from chdlite.configs import HierConfig
+from chdlite.hier_configs import HierConfig
 from chdlite.diffusion import GaussianDiffusion
 from chdlite.domain import for_config, layout_for
 from chdlite.guidance import ValueGuide

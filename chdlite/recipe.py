@@ -33,7 +33,8 @@ import chdlite
 from chdlite import coherence, hier_configs
 from chdlite.envs.maps import ENV_IDS, GOAL_CELLS, get_layout
 from chdlite import windows as windows_lib
-from chdlite.evaluation import ExpertPlanner, evaluate, expert_policy, rollout_policy
+from chdlite.evaluation import evaluate
+from chdlite.rollouts import ExpertPlanner, expert_policy, rollout_policy
 from chdlite.isolation import BHD_GRID, choose
 from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
 from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, write_json_atomic
@@ -95,7 +96,7 @@ GRIDS = {"isolation": BHD_GRID, "with-unguided": ({"classifier": "none"},) + tup
 
 class ExpertSubgoals:
     """A planner that replaces BHD's HL by the expert: its subgoals are the states of the
-    waypoint expert's own rollout (``evaluation.ExpertPlanner``, seeded like the plan) at the
+    waypoint expert's own rollout (``rollouts.ExpertPlanner``, seeded like the plan) at the
     HL's indices (``data.subgoal_indices``), the first set to the start and the last to the goal
     with zero velocity, and BHD's LL fills the segments between them. What the LL can do when
     the HL is right."""
@@ -283,7 +284,7 @@ def failures_by_distance(runs: Sequence[dict], maze: str) -> list:
 
 def expert_steps(maze: str, cells, seeds: Sequence[int] = (0, 1, 2)) -> dict:
     """Steps the waypoint expert needs from each start cell to the maze's fixed goal
-    (``evaluation.expert_policy``: the demonstrations' expert without their action noise):
+    (``rollouts.expert_policy``: the demonstrations' expert without their action noise):
     ``{cell: median over seeds}`` (-1 when it never arrived within the episode)."""
     goal = GOAL_CELLS[maze]
     layout = get_layout(maze)

@@ -150,7 +150,7 @@ def test_steps_to_goal_and_path_xy_input():
 def test_episode_result_path_matches_first_success():
     import gymnasium as gym
     from chdlite.envs import ENV_IDS
-    from chdlite.evaluation import expert_policy, rollout_policy
+    from chdlite.rollouts import expert_policy, rollout_policy
     env = gym.make(ENV_IDS["umaze"])
     res = rollout_policy(expert_policy(U, (1, 1), 3), env, 3, reset_cell=(3, 1), goal_cell=(1, 1))
     env.close()

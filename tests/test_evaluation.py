@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from chdlite.envs import ENV_IDS, get_layout
-from chdlite.evaluation import (D4RL_REF, ExpertPlanner, Scores, episode_setups, evaluate,
-                                reference_returns, rollout, track_action)
+from chdlite.evaluation import D4RL_REF, Scores, evaluate, reference_returns
+from chdlite.rollouts import ExpertPlanner, episode_setups, rollout, track_action
 from chdlite.planners.base import Plan
 from chdlite.plotting import draw_maze
 

@@ -11,7 +11,8 @@ import chdlite  # noqa: F401  (registers the ids)
 from chdlite import results as R
 from chdlite.envs.maps import get_layout
 from chdlite.envs.pointmaze import ENV_IDS
-from chdlite.evaluation import ExpertPlanner, episode_setups, evaluate
+from chdlite.evaluation import evaluate
+from chdlite.rollouts import ExpertPlanner, episode_setups
 from chdlite.worlds import env_id, world_gap
 
 POINTMAZE = "chdlite/PointMaze-UMaze-v0"

@@ -82,7 +82,8 @@ CANDIDATES = (
       "seed": 1}),
     # appendix A2's failure map: from the two farthest start cells the expert needs more steps
     # than the plan's L = 15 x 31 + 1 = 466 states hold; 18 subgoals (L = 528) hold them, at the
-    # price of more states to spend from the nearer cells (not the paper's 16, Table 5)
+    # price of more states to spend from the nearer cells (not the paper's 16, Table 5); scored in
+    # appendix A2.8
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 18 subgoals",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "n_subgoals": 18}),
 )

@@ -12,7 +12,6 @@ x = j + 0.5 - W/2, y = H/2 - (i + 0.5) and is a 1 x 1 box.
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import numpy as np
 

@@ -27,7 +27,6 @@ reference for the size of the effect, not a bound on a network.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Optional, Sequence
 

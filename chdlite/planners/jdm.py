@@ -14,7 +14,6 @@ chain carries nothing the LL chain does not already hold.
 from __future__ import annotations
 
 from functools import partial
-from typing import Optional
 
 import numpy as np
 import torch

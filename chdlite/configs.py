@@ -43,10 +43,16 @@ class DataConfig:
     seed: int = 0
     action_noise: float = 0.5
     world: str = field(default="pymunk", metadata={"omit_at_default": True})
+    # not D4RL's recipe: on arrival the expert waits up to this many steps (chdlite.data); left
+    # out of the keys at 0, as the world
+    dwell_steps: int = field(default=0, metadata={"omit_at_default": True})
 
     def __post_init__(self):
         if self.world not in DEMO_WORLDS:
             raise ValueError(f"DataConfig.world must be one of {DEMO_WORLDS}, got {self.world!r}")
+        if (isinstance(self.dwell_steps, bool) or not isinstance(self.dwell_steps, int)
+                or self.dwell_steps < 0):
+            raise ValueError(f"DataConfig.dwell_steps must be a non-negative integer, got {self.dwell_steps!r}")
 
 
 @dataclass(frozen=True)

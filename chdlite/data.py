@@ -3,7 +3,9 @@ model trains on, and their normalisation, are cut from them in :mod:`chdlite.win
 
 The recipe is D4RL's: one continuous stream (no resets between goals) in which the waypoint
 expert drives to a random goal cell, its actions get N(0, noise^2) added and are then clipped
-to [-1, 1], and a new goal is drawn on arrival or after a step limit.
+to [-1, 1], and a new goal is drawn on arrival or after a step limit. One option departs
+from D4RL (off by default): ``dwell_steps`` keeps the expert on a reached goal for a random
+number of steps before the next goal is drawn (appendix A2.10: windows that arrive early and wait).
 """
 from __future__ import annotations
 
@@ -91,7 +93,8 @@ class Demonstrations:
 # ----------------------------------------------------------------- generation
 def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
                             action_noise: float = 0.5, max_segment_steps: Optional[int] = None,
-                            progress: bool = True, world: str = "pymunk") -> Demonstrations:
+                            progress: bool = True, world: str = "pymunk",
+                            dwell_steps: int = 0) -> Demonstrations:
     """Run the noisy expert for ``n_steps`` in one continuous episode of the pymunk twin, or
     (``world="pointmaze"``, a named maze only) of MuJoCo PointMaze, the D4RL recipe on MuJoCo.
 
@@ -100,6 +103,11 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
     when the agent is within ``ARRIVAL_DISTANCE`` of the goal and slower than
     ``ARRIVAL_SPEED``, or after ``max_segment_steps`` steps on one goal (default: the maze's
     episode length, 300 for custom grids). Every random draw comes from ``seed``.
+
+    ``dwell_steps`` D > 0 (not D4RL's recipe): on arrival the expert keeps driving to the goal it
+    reached for d ~ Uniform{0, ..., D} more steps (drawn from the same ``rng``) and only then gets
+    a new goal, so the stream holds windows that reach a goal early and wait on it. D = 0 draws
+    nothing extra: the stream is the one the option did not exist for.
 
     Returns a :class:`Demonstrations` with N = ``n_steps``.
     """
@@ -110,6 +118,7 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
     if max_segment_steps is None:
         max_segment_steps = EPISODE_STEPS.get(layout.name, 300)
     max_segment_steps = positive_int(max_segment_steps, "max_segment_steps")
+    dwell_steps = nonnegative_int(dwell_steps, "dwell_steps")
 
     rng = np.random.default_rng(seed)
     if world == "pymunk":
@@ -144,6 +153,7 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
     gx, gy = float(goal[0]), float(goal[1])
     new_goal[0] = True
     seg = 0
+    hold = None          # steps left on a reached goal (dwell_steps > 0), None while driving
     arrivals = timeouts = 0
     bar = tqdm(total=n_steps, desc=f"demos {layout.name}", leave=False, disable=not progress,
                mininterval=0.5)
@@ -159,11 +169,23 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
         o, *_ = env.step(a)
         state = o["observation"]
         seg += 1
-        arrived = (math.hypot(state[0] - gx, state[1] - gy) < ARRIVAL_DISTANCE
-                   and math.hypot(state[2], state[3]) < ARRIVAL_SPEED)
-        if (arrived or seg >= max_segment_steps) and t + 1 < n_steps:
-            arrivals += arrived
-            timeouts += not arrived
+        if hold is not None:
+            hold -= 1
+            switch = hold <= 0
+        else:
+            arrived = (math.hypot(state[0] - gx, state[1] - gy) < ARRIVAL_DISTANCE
+                       and math.hypot(state[2], state[3]) < ARRIVAL_SPEED)
+            if arrived and dwell_steps and t + 1 < n_steps:
+                arrivals += 1
+                hold = int(rng.integers(dwell_steps + 1))
+                switch = hold == 0
+            else:
+                switch = arrived or seg >= max_segment_steps
+                if switch and t + 1 < n_steps:
+                    arrivals += arrived
+                    timeouts += not arrived
+        if switch and t + 1 < n_steps:
+            hold = None
             goal = draw_goal(state[:2])
             gx, gy = float(goal[0]), float(goal[1])
             new_goal[t + 1] = True
@@ -178,6 +200,8 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
             "arrivals": int(arrivals), "timeouts": int(timeouts), "format_version": FORMAT_VERSION}
     if world != "pymunk":
         meta["world"] = world       # the twin's files keep the meta they always had
+    if dwell_steps:
+        meta["dwell_steps"] = dwell_steps
     env.close()
     return Demonstrations(obs, act, goals, new_goal, meta)
 
@@ -255,7 +279,7 @@ def load_demonstrations(path) -> Demonstrations:
 
 def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_noise: float = 0.5,
                    max_segment_steps: Optional[int] = None, progress: bool = True,
-                   world: str = "pymunk") -> Demonstrations:
+                   world: str = "pymunk", dwell_steps: int = 0) -> Demonstrations:
     """:func:`generate_demonstrations`, cached under ``<cache_dir>/data/<maze>-<hash>.npz``.
 
     The hash covers the arguments, the maze grid and ``FORMAT_VERSION``. A cached file that
@@ -270,16 +294,22 @@ def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_n
            "arrival": [ARRIVAL_DISTANCE, ARRIVAL_SPEED], "format_version": FORMAT_VERSION}
     if world != "pymunk":
         key["world"] = world        # the twin's files keep their names
+    dwell_steps = nonnegative_int(dwell_steps, "dwell_steps")
+    if dwell_steps:
+        key["dwell_steps"] = dwell_steps    # as the world: files without the option keep their names
     path = cache_dir() / "data" / f"{layout.name}-{config_hash(key)}.npz"
     if path.exists():
         demos = load_demonstrations(path)
         got = {k: demos.meta.get(k) for k in ("maze", "n_steps", "seed", "action_noise", "max_segment_steps")}
         got["world"] = demos.meta.get("world", "pymunk")
-        want = {**{k: key[k] for k in got if k != "world"}, "world": world}
+        got["dwell_steps"] = demos.meta.get("dwell_steps", 0)
+        want = {**{k: key[k] for k in got if k not in ("world", "dwell_steps")}, "world": world,
+                "dwell_steps": dwell_steps}
         if got != want:
             raise DatasetError(f"{path}: holds {got}, not the requested {want}")
         return demos
-    demos = generate_demonstrations(layout, n_steps, seed, action_noise, max_segment_steps, progress, world)
+    demos = generate_demonstrations(layout, n_steps, seed, action_noise, max_segment_steps, progress, world,
+                                    dwell_steps)
     save_demonstrations(path, demos)
     return demos
 
@@ -288,3 +318,10 @@ def _int(v, name: str) -> int:
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
         raise ValueError(f"{name} must be an integer, got {v!r}")
     return int(v)
+
+
+def nonnegative_int(v, name: str) -> int:
+    v = _int(v, name)
+    if v < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {v}")
+    return v

@@ -86,6 +86,18 @@ CANDIDATES = (
     # appendix A2.8
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 18 subgoals",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "n_subgoals": 18}),
+    # appendix A2.7's other lead: a plan from a near start must spend L states and end on the goal,
+    # and D4RL's stream, which leaves a goal as soon as it is reached, has almost no such windows.
+    # Demonstrations in which the expert waits U{0..L} steps at each reached goal (data.py's
+    # dwell_steps, not D4RL's recipe) hold one for every start; twice the steps keep about the
+    # 200k steps of driving the registered recipe has (about half the steps wait). Scored in
+    # appendix A2.10, at the paper's 16 subgoals and at 18
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k steps that wait up to L = 466 at each goal",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000,
+      "data": {"n_steps": 400000, "dwell_steps": 466}}),
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 18 subgoals; 400k steps that wait up to L = 528 at each goal",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "n_subgoals": 18,
+      "data": {"n_steps": 400000, "dwell_steps": 528}}),
 )
 
 

@@ -69,9 +69,40 @@ def test_segment_step_limit():
     assert np.diff(np.r_[starts, 600]).max() <= 50 and d.meta["timeouts"] > 0
 
 
+def test_dwelling_holds_each_reached_goal_then_moves_on(demos):
+    D = 60
+    d = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False, dwell_steps=D)
+    assert d.meta["dwell_steps"] == D and "dwell_steps" not in demos.meta
+    # the stream starts as the D4RL one and departs from it at the first arrival
+    first = np.flatnonzero(demos.new_goal)[1]
+    np.testing.assert_array_equal(d.observations[:first], demos.observations[:first])
+    assert not np.array_equal(d.observations, demos.observations)
+    # each goal: driving until the arrival test first passes, then at most D more steps on it
+    starts = np.r_[np.flatnonzero(d.new_goal), 4000]
+    holds = []
+    for a, b in zip(starts[:-2], starts[1:-1]):         # every goal but the last (it may be cut)
+        o, g = d.observations[a + 1:b + 1], d.goals[a]
+        arrived = ((np.linalg.norm(o[:, :2] - g, axis=1) < ARRIVAL_DISTANCE)
+                   & (np.linalg.norm(o[:, 2:], axis=1) < ARRIVAL_SPEED))
+        assert arrived.any()                             # no timeouts on the U-maze
+        arrival = a + 1 + int(np.argmax(arrived))       # index of the first state that passed it
+        holds.append(b - arrival)                       # d: the new goal comes d steps later
+        # while it waits, the agent stays in the goal's cell
+        assert np.abs(d.observations[arrival:b, :2] - g).max() < 0.5
+    assert min(holds) >= 0 and max(holds) <= D and np.mean(holds) > D / 4   # d ~ U{0..D}, mean D/2
+    assert d.meta["arrivals"] in (len(starts) - 2, len(starts) - 1)          # the last goal may be cut
+
+
+def test_no_dwelling_is_the_d4rl_stream(demos):
+    again = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False, dwell_steps=0)
+    np.testing.assert_array_equal(again.observations, demos.observations)
+    assert again.meta == demos.meta
+
+
 @pytest.mark.parametrize("kwargs, message", [
     ({"n_steps": 0}, "n_steps"), ({"n_steps": 2.5}, "n_steps"), ({"action_noise": -1}, "action_noise"),
     ({"maze": "nope"}, "unknown maze"), ({"max_segment_steps": 0}, "max_segment_steps"),
+    ({"dwell_steps": -1}, "dwell_steps"), ({"dwell_steps": 1.5}, "dwell_steps"), ({"dwell_steps": True}, "dwell_steps"),
 ])
 def test_generation_argument_checks(kwargs, message):
     args = dict(maze="umaze", n_steps=10, progress=False)
@@ -240,3 +271,27 @@ def test_windows_and_stack(demos):
         windows(demos, len(demos) + 1)
     with pytest.raises(ValueError, match="stride"):
         windows(demos, 4, stride=0)
+
+
+def test_dwelling_demonstrations_have_their_own_file_and_keys(tmp_cache):
+    """dwell_steps > 0 is its own cached stream and changes every model key; at 0 it stays out of
+    the keys, so the models trained before the option keep their names."""
+    import dataclasses
+
+    import chdlite
+    from chdlite.training import config_hash, config_to_dict
+
+    d = demonstrations("umaze", n_steps=1500, seed=1, dwell_steps=40, progress=False)
+    plain = demonstrations("umaze", n_steps=1500, seed=1, progress=False)
+    assert d.meta["dwell_steps"] == 40 and "dwell_steps" not in plain.meta
+    assert len(list((tmp_cache / "data").glob("*.npz"))) == 2
+    np.testing.assert_array_equal(demonstrations("umaze", n_steps=1500, seed=1, dwell_steps=40).observations,
+                                  d.observations)
+    hier = chdlite.configs.get("bhd-umaze")
+    assert "dwell_steps" not in config_to_dict(hier.key("hl"))["data"]
+    waits = dataclasses.replace(hier, data=dataclasses.replace(hier.data, dwell_steps=40))
+    assert all(config_hash(config_to_dict(hier.key(c))) != config_hash(config_to_dict(waits.key(c)))
+               for c in ("hl", "ll"))
+    for bad in (-1, 2.0, True):
+        with pytest.raises(ValueError, match="dwell_steps"):
+            chdlite.configs.DataConfig(dwell_steps=bad)

@@ -11,6 +11,7 @@ import pytest
 
 from chdlite import records
 from chdlite import results as R
+from chdlite import results_command as RC
 from chdlite import results_file      # where resumable looks up config_drift
 from chdlite.hier_configs import HierConfig
 from chdlite.planners.base import Plan
@@ -224,20 +225,20 @@ def test_run_validates_its_arguments():
 # ----------------------------------------------------------------------------- the command line
 def _error(capsys, argv):
     with pytest.raises(SystemExit) as e:
-        R.parse_args(argv)
+        RC.parse_args(argv)
     assert e.value.code == 2
     return capsys.readouterr().err
 
 
 def test_cli_defaults_and_options(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    a = R.parse_args([])
+    a = RC.parse_args([])
     assert (a.budget, a.mazes, a.tasks, a.methods) == ("default", list(R.MAZES), list(R.TASKS), list(R.METHODS))
     assert (a.episodes, a.seed, a.chd_options, a.ablations, a.no_reference) == (100, 0, {}, False, False)
     assert str(a.out) == "results/default.json" and (tmp_path / "results").is_dir()
     monkeypatch.setenv("CHDLITE_BUDGET", "full")
-    assert R.parse_args([]).budget == "full" and str(R.parse_args([]).out) == "results/full.json"
-    a = R.parse_args(["--budget", "default", "--mazes", "umaze", "medium", "umaze", "--tasks", "maze2d",
+    assert RC.parse_args([]).budget == "full" and str(RC.parse_args([]).out) == "results/full.json"
+    a = RC.parse_args(["--budget", "default", "--mazes", "umaze", "medium", "umaze", "--tasks", "maze2d",
                       "--episodes", "7", "--seed", "3", "--out", str(tmp_path / "o" / "x.json"),
                       "--chd-options", "lambda_g=0.5", "t_max=none", "trace=false", "n_guide_steps=2",
                       "classifier=trajectory", "--ablations"])
@@ -284,7 +285,7 @@ def test_main_writes_the_file_and_prints_the_table(tmp_path, monkeypatch, capsys
     out = tmp_path / "r" / "default.json"
     argv = ["--mazes", "umaze", "--tasks", "maze2d", "--episodes", "2", "--seed", "1", "--out", str(out),
             "--no-progress", "--no-reference"]
-    assert R.main(argv) == 0
+    assert RC.main(argv) == 0
     res = R.load(out)
     assert res["command"] == ["python", "-m", "chdlite.results", *argv]
     assert (res["budget"], res["seed"], res["episodes"], res["complete"]) == ("default", 1, 2, True)
@@ -327,10 +328,10 @@ def test_resume_keeps_finished_jobs_and_refuses_another_experiment(tmp_path, mon
     monkeypatch.setattr(results_file, "config_drift", lambda res: [])     # stand-ins have no registered config
     out = tmp_path / "r.json"
     base = ["--tasks", "maze2d", "--episodes", "2", "--out", str(out), "--no-progress", "--no-reference"]
-    assert R.main(["--mazes", "umaze", *base]) == 0
+    assert RC.main(["--mazes", "umaze", *base]) == 0
     first = R.load(out)
     calls.clear()
-    assert R.main(["--mazes", "umaze", "medium", *base, "--resume"]) == 0
+    assert RC.main(["--mazes", "umaze", "medium", *base, "--resume"]) == 0
     res = R.load(out)
     assert {m for _, m in calls} == {"medium"}                  # the U-maze was not run again
     assert res["resumed"]["jobs"] == [["umaze", "maze2d"]]
@@ -338,10 +339,10 @@ def test_resume_keeps_finished_jobs_and_refuses_another_experiment(tmp_path, mon
     assert [r["returns"] for r in kept] == [r["returns"] for r in first["runs"]]
     assert {(p["maze"]) for p in res["paired"]} == {"umaze", "medium"}
     with pytest.raises(R.ResultsError, match=r"other \['episodes'\]"):
-        R.main(["--mazes", "umaze", *base[:2], "--episodes", "3", *base[4:], "--resume"])
+        RC.main(["--mazes", "umaze", *base[:2], "--episodes", "3", *base[4:], "--resume"])
     monkeypatch.setattr(results_file, "config_drift", lambda res: [("umaze", "bhd", "h", 32, 16)])
     with pytest.raises(R.ResultsError, match="registered configs changed"):
-        R.main(["--mazes", "umaze", *base, "--resume"])
+        RC.main(["--mazes", "umaze", *base, "--resume"])
 
 
 def _iso_summary(val_seed=100000, budget="default"):

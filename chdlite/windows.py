@@ -159,6 +159,28 @@ def stack_window(demos: Demonstrations, starts, horizon: int) -> np.ndarray:
     return np.concatenate([demos.observations[idx], demos.actions[idx]], axis=-1)
 
 
+def waits_at_goal(demos: Demonstrations, horizon: int, goal_xy, radius: float = 0.5):
+    """Every ``horizon``-step window whose last state lies within ``radius`` of ``goal_xy``, and
+    how long it had been there: the window's start state and the steps from its first state
+    within ``radius`` of the goal to its last (0: it got there on its last step). What a planner
+    conditioned on a start and on ending at the goal learns to do with the steps it does not
+    need (appendix A2.10).
+
+    Returns ``(starts [M] int64, start_xy [M, 2], wait [M] int64)``."""
+    horizon = positive_int(horizon, "horizon")
+    g = np.asarray(goal_xy, dtype=np.float64)
+    if g.shape != (2,) or not np.all(np.isfinite(g)):
+        raise ValueError(f"goal_xy must be a finite (x, y), got {goal_xy!r}")
+    if not (isinstance(radius, (int, float)) and not isinstance(radius, bool) and radius > 0):
+        raise ValueError(f"radius must be a positive number, got {radius!r}")
+    s = windows(demos, horizon)
+    near = np.linalg.norm(demos.observations[:, :2].astype(np.float64) - g, axis=1) < radius
+    s = s[near[s + horizon - 1]]
+    at = np.flatnonzero(near)
+    first = at[np.searchsorted(at, s)]          # the first state near the goal at or after each start
+    return s, demos.observations[s, :2].copy(), (s + horizon - 1 - first).astype(np.int64)
+
+
 def positive_int(v, name: str) -> int:
     """``v`` as an int >= 1, or a ValueError naming ``name`` (bools and floats are refused)."""
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 1:

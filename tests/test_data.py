@@ -295,3 +295,22 @@ def test_dwelling_demonstrations_have_their_own_file_and_keys(tmp_cache):
     for bad in (-1, 2.0, True):
         with pytest.raises(ValueError, match="dwell_steps"):
             chdlite.configs.DataConfig(dwell_steps=bad)
+
+
+def test_waits_at_goal_on_a_hand_made_stream():
+    from chdlite.windows import waits_at_goal
+    # x runs 0, 1, ..., 9 then stays at 9: with the goal at (9, 0) and 4-step windows, the windows
+    # ending near it start at 6.. and have waited 0, 1, 2, ... steps
+    x = np.r_[np.arange(10.0), np.full(5, 9.0)]
+    obs = np.zeros((15, 4), np.float32)
+    obs[:, 0] = x
+    d = Demonstrations(obs, np.zeros((15, 2), np.float32), np.zeros((15, 2), np.float32),
+                       np.r_[True, np.zeros(14, bool)], meta={})
+    s, xy, wait = waits_at_goal(d, 4, (9.0, 0.0), radius=0.5)
+    np.testing.assert_array_equal(s, np.arange(6, 12))
+    np.testing.assert_array_equal(xy[:, 0], x[6:12])
+    np.testing.assert_array_equal(wait, [0, 1, 2, 3, 3, 3])
+    assert waits_at_goal(d, 4, (30.0, 0.0))[0].size == 0
+    for bad in ({"goal_xy": (1.0,)}, {"goal_xy": (np.nan, 0.0)}, {"radius": 0}, {"radius": True}):
+        with pytest.raises(ValueError, match="goal_xy|radius"):
+            waits_at_goal(d, 4, **{"goal_xy": (9.0, 0.0), **bad})

@@ -1,4 +1,5 @@
-"""Checks for the exercises in ``exercises/`` (four ablations of CHD's HL-LL coupling).
+"""Checks for exercises 1 and 2 in ``exercises/`` (ablations of CHD's HL-LL coupling); the other
+exercises have their checks in the modules the table names.
 
 Each ``check_*`` function takes the learner's function, runs it on small independent inputs
 (random tensors, a small randomly initialised :class:`chdlite.nets.ValueNet`, a duck-typed fake
@@ -11,9 +12,10 @@ check                                  paper
 =====================================  ==========================================================
 :func:`check_async_hl_guidance`        Eqs. (10)–(11), Sec. 3.2 / Appendix D.3
 :func:`check_segment_log_p`            Eq. (13), Sec. 3.2 / Appendix D.4
-:func:`check_async_schedule`           Eq. (9) and Algorithm 2 (CHD Sampling)
-:func:`check_lambda_sweep`             the guidance scale lambda^g of Eq. (10)
+``check_async_schedule``              Eq. (9) and Algorithm 2 (CHD Sampling) (``chdlite.exercises_schedule``)
+``check_lambda_sweep``                the guidance scale lambda^g of Eq. (10) (``chdlite.exercises_sweep``)
 ``check_coupled_round``               one round of Algorithm 2 (``chdlite.exercises_alg2``)
+``check_unreached_segments``          the kitchen's LL -> HL feedback (``chdlite.exercises_kitchen``)
 =====================================  ==========================================================
 
 The checks do not import the reference solutions (``exercises/solutions.py``); each computes
@@ -22,16 +24,13 @@ the expected answer its own way.
 from __future__ import annotations
 
 import math
-from typing import List, Optional
 
-import numpy as np
 import torch
 
 from chdlite.checks import CheckResult, Raised as _Raised, call as _call, close as _close
 from chdlite.checks import fail as _fail, guarded as _guarded, ok as _ok, tensor_result as _tensor_result
 
-__all__ = ["CheckResult", "check_async_hl_guidance", "check_segment_log_p", "check_async_schedule",
-           "schedule_problems", "check_lambda_sweep", "FakeSweepPlanner"]
+__all__ = ["CheckResult", "check_async_hl_guidance", "check_segment_log_p"]
 
 Tensor = torch.Tensor
 
@@ -267,214 +266,3 @@ def _diagnose_segment(out, ref, net, tau_g, tau_x, t, N, h, several=False) -> Ch
     where = "with B = 3 plans (but right for one plan: check the plan-major layout)" if several else "for one plan"
     err = (out - ref).abs().max().item()
     return _fail(f"result differs from sum_i net(tau^x_i, t, (g_i, g_{{i+1}})) {where}; max abs error {err:.3g}")
-
-
-# ============================================================================ exercise 3
-def _as_steps(rounds, T):
-    """Normalise a schedule to a list of lists of (level, t); raise ValueError on bad structure."""
-    if isinstance(rounds, (str, bytes)) or not isinstance(rounds, (list, tuple)):
-        raise ValueError(f"a schedule is a list of rounds, got {type(rounds).__name__}")
-    if rounds and all(isinstance(r, (list, tuple)) and len(r) == 2 and isinstance(r[0], str) for r in rounds):
-        raise ValueError(f"a schedule is a list of ROUNDS, each a list of steps, e.g. [[('hl', {T})], "
-                         f"[('hl', {T - 1}), ('ll', {T})], ...]; got a flat list of steps")
-    out = []
-    for k, r in enumerate(rounds, 1):
-        if isinstance(r, (str, bytes)) or not isinstance(r, (list, tuple, set, frozenset)):
-            raise ValueError(f"round {k} must be a list of steps, got {r!r}")
-        steps = []
-        for s in r:
-            if isinstance(s, (str, bytes)) or not isinstance(s, (list, tuple)) or len(s) != 2:
-                raise ValueError(f"round {k}: a step is a pair (level, t) like ('hl', {T}), got {s!r}")
-            level, t = s
-            if level not in ("hl", "ll"):
-                raise ValueError(f"round {k}: unknown level {level!r} in {s!r}; use 'hl' or 'll'")
-            if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, np.integer)):
-                raise ValueError(f"round {k}: the step index of {s!r} must be an int")
-            steps.append((level, int(t)))
-        out.append(steps)
-    return out
-
-
-def schedule_problems(rounds, T: int) -> List[str]:
-    """Everything wrong with a CHD sampling schedule for T diffusion steps, [] if it is valid.
-
-    A schedule is a list of rounds; a round is a list of steps ``("hl", t)`` / ``("ll", t)``, the
-    reverse step t -> t-1 of that level (t = T..1). The rules (Eq. (12) and Algorithm 2):
-
-    * every step of both levels exactly once, no empty round;
-    * at most one step of each level per round (one network call per level and round);
-    * HL step t-1 after HL step t (it denoises tau^g_{t-1}, HL step t's output);
-    * LL step t after HL step t: p_theta_x(tau^x_{t-1} | tau^g_{t-1}, tau^x_t) reads tau^g_{t-1};
-    * LL step t after LL step t+1 (it denoises tau^x_t, LL step t+1's output).
-
-    "After" means in a strictly later round. This does not check that the schedule is the shortest
-    possible (:func:`check_async_schedule` does)."""
-    try:
-        sched = _as_steps(rounds, T)
-    except ValueError as e:
-        return [str(e)]
-    problems = []
-    where = {}
-    for k, r in enumerate(sched, 1):
-        if not r:
-            problems.append(f"round {k} is empty: drop it (an empty round still costs a sequential wait)")
-        for level in ("hl", "ll"):
-            mine = [s for s in r if s[0] == level]
-            if len(mine) > 1:
-                problems.append(f"round {k} holds {len(mine)} {level.upper()} steps {mine}: one {level.upper()} "
-                                f"call per round, and each {level.upper()} step needs the previous one's output")
-        for s in r:
-            where.setdefault(s, []).append(k)
-    for s in sorted(where):
-        if not 1 <= s[1] <= T:
-            problems.append(f"{s} is not a step: t runs from T = {T} down to 1 (step t denoises level t -> t-1)")
-    for level in ("hl", "ll"):
-        for t in range(T, 0, -1):
-            ks = where.get((level, t), [])
-            if not ks:
-                problems.append(f"{(level, t)} is missing: every step of both levels runs exactly once")
-            elif len(ks) > 1:
-                problems.append(f"{(level, t)} appears {len(ks)} times (rounds {ks}): every step runs exactly once")
-    if problems:
-        return problems
-    r = {s: ks[0] for s, ks in where.items()}
-    for t in range(T, 1, -1):
-        if r[("hl", t - 1)] <= r[("hl", t)]:
-            problems.append(f"('hl', {t - 1}) in round {r[('hl', t - 1)]} must come after ('hl', {t}) in round "
-                            f"{r[('hl', t)]}: HL step {t - 1} denoises tau^g_{t - 1}, the output of HL step {t}")
-    for t in range(T, 0, -1):
-        if r[("ll", t)] <= r[("hl", t)]:
-            problems.append(f"('ll', {t}) in round {r[('ll', t)]} must come after ('hl', {t}) in round "
-                            f"{r[('hl', t)]}: the LL step {t} -> {t - 1} is conditioned on tau^g_{t - 1}, "
-                            f"which HL step {t} produces")
-        if t < T and r[("ll", t)] <= r[("ll", t + 1)]:
-            problems.append(f"('ll', {t}) in round {r[('ll', t)]} must come after ('ll', {t + 1}) in round "
-                            f"{r[('ll', t + 1)]}: LL step {t} denoises tau^x_{t}, the output of LL step {t + 1}")
-    return problems
-
-
-@_guarded
-def check_async_schedule(fn) -> CheckResult:
-    """Check ``fn(T) -> list of rounds``, the asynchronous schedule of Algorithm 2 / Eq. (9): valid
-    by its dependencies (:func:`schedule_problems`) and using the minimal T + 1 sequential
-    rounds, for T in (1, 2, 3, 5, 32)."""
-    for T in (3, 1, 2, 5, 32):
-        rounds = _call(fn, T)
-        problems = schedule_problems(rounds, T)
-        shown = f"\n  your schedule for T = {T}: {rounds!r}" if T <= 5 else ""
-        if problems:
-            head = f"for T = {T}: " + problems[0]
-            more = f"\n  (+ {len(problems) - 1} more problem(s): {problems[1:3]})" if len(problems) > 1 else ""
-            return _fail(head + more + shown)
-        n = len(rounds)
-        if n != T + 1:
-            msg = (f"for T = {T} the schedule is valid but takes {n} sequential rounds; the minimum is "
-                   f"T + 1 = {T + 1} (the chain ('hl', {T}), ..., ('hl', 1), ('ll', 1) needs that many)")
-            if n == 2 * T:
-                msg += (". This looks like the synchronous chain (HL step, then LL step, in turn): "
-                        "let LL step t+1 run in the same round as HL step t")
-            return _fail(msg + shown)
-    return _ok("async_schedule respects every dependency of Eq. (9) and takes the minimal "
-               "T + 1 rounds (T = 1, 2, 3, 5, 32).")
-
-
-# ============================================================================ exercise 4
-UMAZE = "chdlite/PymunkMaze-UMaze-v0"
-
-
-class FakeSweepPlanner:
-    """A duck-typed stand-in for a CHD planner, for checking a lambda sweep in a second.
-
-    * ``with_options(**kw)`` returns a copy with the given sampling fields (it remembers
-      ``lambda_g``); unknown fields raise TypeError, as :meth:`HierPlanner.with_options` does.
-    * ``plan(obs, goal_xy, seed)`` returns a valid :class:`chdlite.Plan`: a straight line of
-      ``horizon`` states from ``obs`` to the goal, ``info = {"lambda_g": ..., "seed": ...}``.
-
-    All copies share ``calls``, a list of ``(lambda_g, seed)`` for every plan made."""
-
-    def __init__(self, lambda_g: float = 1.0, horizon: int = 40, calls: Optional[list] = None):
-        self.lambda_g = lambda_g
-        self.horizon = horizon
-        self.calls = [] if calls is None else calls
-
-    def with_options(self, *, progress: bool = False, **kw) -> "FakeSweepPlanner":
-        from chdlite.hier_configs import HierConfig
-
-        bad = set(kw) - set(HierConfig.SAMPLING_FIELDS)
-        if bad:
-            raise TypeError(f"with_options changes sampling fields only, not {sorted(bad)}")
-        return FakeSweepPlanner(kw.get("lambda_g", self.lambda_g), self.horizon, self.calls)
-
-    def plan(self, obs, goal_xy, seed: int = 0):
-        from chdlite.planners.base import Plan, check_plan_inputs
-
-        obs, goal_xy = check_plan_inputs(obs, goal_xy)
-        goal = np.array([goal_xy[0], goal_xy[1], 0.0, 0.0])
-        states = np.linspace(obs, goal, self.horizon)
-        self.calls.append((self.lambda_g, int(seed)))
-        return Plan(states=states, actions=np.zeros((self.horizon, 2)),
-                    info={"lambda_g": self.lambda_g, "seed": int(seed)})
-
-
-@_guarded
-def check_lambda_sweep(fn) -> CheckResult:
-    """Check ``fn(planner, lambdas, env_id, episodes, seed) -> {float(lambda): Scores}`` on a
-    :class:`FakeSweepPlanner`: one Scores per lambda^g (Eq. (10)'s guidance scale),
-    each made by ``planner.with_options(lambda_g=lam)``, all on the SAME seeded episodes
-    (paired), with the requested env, episode count and ``reference=False``."""
-    from chdlite.evaluation import Scores
-
-    base_lambda, lambdas, episodes, seed = 1.0, [0.0, 0.5, 2.0], 3, 11
-    planner = FakeSweepPlanner(lambda_g=base_lambda)
-    out = _call(fn, planner, list(lambdas), UMAZE, episodes, seed)
-    if not isinstance(out, dict):
-        return _fail(f"lambda_sweep must return a dict {{lambda: Scores}}, got {type(out).__name__}")
-    try:
-        keys = {float(k): v for k, v in out.items()}
-    except (TypeError, ValueError):
-        return _fail(f"the dict's keys must be the lambdas (floats), got {list(out)}")
-    want = [float(x) for x in lambdas]
-    missing, extra = [x for x in want if x not in keys], [k for k in keys if k not in want]
-    if missing or extra:
-        return _fail(f"the dict's keys must be exactly the lambdas {want}; missing {missing}, unexpected {extra}")
-    if planner.lambda_g != base_lambda:
-        return _fail("the sweep changed the planner it was given (planner.lambda_g); use "
-                     "planner.with_options(lambda_g=lam), which returns a new planner")
-    expected_seeds = list(range(seed, seed + episodes))
-    first = None
-    for lam in want:
-        s = keys[lam]
-        if not isinstance(s, Scores):
-            return _fail(f"lambda_g={lam}: expected a chdlite.evaluation.Scores (what chdlite.evaluate "
-                         f"returns), got {type(s).__name__}")
-        if s.env_id != UMAZE:
-            return _fail(f"lambda_g={lam} was evaluated on {s.env_id!r}, not the env_id passed in ({UMAZE!r})")
-        if len(s.returns) != episodes:
-            return _fail(f"lambda_g={lam} has {len(s.returns)} episodes; {episodes} were asked for")
-        used = sorted({(ep.plan.info.get("lambda_g") if ep.plan is not None else None) for ep in s.episodes},
-                      key=repr)
-        if used != [lam]:
-            hint = (" (the planner's own setting: did you evaluate `planner` instead of "
-                    "planner.with_options(lambda_g=lam)?)" if used == [base_lambda] else "")
-            return _fail(f"the Scores under key {lam} were made by a planner with lambda_g = "
-                         f"{used[0] if len(used) == 1 else used}{hint}")
-        seeds = [ep.seed for ep in s.episodes]
-        if seeds != expected_seeds:
-            return _fail(f"lambda_g={lam} was evaluated on episode seeds {seeds}, not {expected_seeds}: use the "
-                         f"seed passed in ({seed}) for EVERY lambda, so that all lambdas see the same starts, "
-                         f"goals and noise (a paired comparison)")
-        if first is None:
-            first = s
-        elif not (np.array_equal(s.start_cells, first.start_cells)
-                  and np.array_equal(s.goal_cells, first.goal_cells)):
-            return _fail(f"lambda_g={lam} saw other start / goal cells than lambda_g={want[0]}: the episodes "
-                         f"must be the same for every lambda (paired)")
-        if s.ref_random is not None:
-            return _fail("pass reference=False to chdlite.evaluate: the random / expert reference "
-                         "returns are not needed for a sweep and cost two extra rollouts per episode")
-    plan_seeds = sorted(sd for _, sd in planner.calls)
-    if plan_seeds != sorted(expected_seeds * len(want)):
-        return _fail(f"the planner was asked for {len(planner.calls)} plans; a sweep of {len(want)} lambdas x "
-                     f"{episodes} episodes makes {len(want) * episodes}")
-    return _ok(f"lambda_sweep evaluates each of {len(want)} lambdas with planner.with_options(lambda_g=lam) "
-               f"on the same {episodes} seeded episodes (paired).")

@@ -16,6 +16,8 @@ import torch
 
 import chdlite
 from chdlite import exercises as E
+from chdlite import exercises_schedule as ES
+from chdlite import exercises_sweep as EW
 from chdlite.exercises_alg2 import check_coupled_round
 from chdlite.exercises_kitchen import check_unreached_segments
 
@@ -25,8 +27,8 @@ EX = REPO / "exercises"
 NOTEBOOKS = {
     "async_hl_guidance": ("ex1_ll_to_hl_feedback", E.check_async_hl_guidance),
     "segment_log_p": ("ex2_segment_vs_trajectory", E.check_segment_log_p),
-    "async_schedule": ("ex3_sync_vs_async", E.check_async_schedule),
-    "lambda_sweep": ("ex4_lambda_sweep", E.check_lambda_sweep),
+    "async_schedule": ("ex3_sync_vs_async", ES.check_async_schedule),
+    "lambda_sweep": ("ex4_lambda_sweep", EW.check_lambda_sweep),
     "coupled_round": ("ex5_coupled_round", check_coupled_round),
     "unreached_segments": ("ex6_kitchen_feedback", check_unreached_segments),
 }
@@ -92,7 +94,7 @@ def test_a_check_never_raises():
     for _, check in NOTEBOOKS.values():
         r = check(boom)
         assert not r and "RuntimeError" in r.message and "kaput" in r.message
-    assert not E.check_async_schedule("not a function")
+    assert not ES.check_async_schedule("not a function")
 
 
 # ---------------------------------------------------------------- exercise 1
@@ -142,9 +144,9 @@ def test_segment_classifier_names_the_mistake(wrong, words):
 
 def test_sync_schedule_is_valid_but_not_minimal():
     for T in (1, 2, 5):
-        assert E.schedule_problems(S.sync_schedule(T), T) == []
+        assert ES.schedule_problems(S.sync_schedule(T), T) == []
         assert len(S.sync_schedule(T)) == 2 * T
-    r = E.check_async_schedule(S.sync_schedule)
+    r = ES.check_async_schedule(S.sync_schedule)
     assert not r and "synchronous" in r.message and "T + 1" in r.message, r.message
 
 
@@ -173,7 +175,7 @@ def test_expected_async_schedule_literally():
     (lambda T: ["hl", "ll"], "must be a list of steps"),
 ])
 def test_schedule_names_the_mistake(wrong, words):
-    r = E.check_async_schedule(wrong)
+    r = ES.check_async_schedule(wrong)
     assert not r and words in r.message, r.message
 
 
@@ -196,12 +198,12 @@ def _sweep(seed_of, planner_of=lambda p, lam: p.with_options(lambda_g=lam), refe
     (lambda planner, lambdas, env_id, episodes, seed: [], "must return a dict"),
 ])
 def test_sweep_names_the_mistake(wrong, words):
-    r = E.check_lambda_sweep(wrong)
+    r = EW.check_lambda_sweep(wrong)
     assert not r and words in r.message, r.message
 
 
 def test_fake_planner_remembers_lambda_and_plans_a_line():
-    p = E.FakeSweepPlanner(lambda_g=1.0)
+    p = EW.FakeSweepPlanner(lambda_g=1.0)
     q = p.with_options(lambda_g=0.25)
     assert p.lambda_g == 1.0 and q.lambda_g == 0.25
     plan = q.plan(np.array([1.0, 1.0, 0.0, 0.0]), np.array([3.0, 1.0]), seed=4)

@@ -206,6 +206,26 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
     return Demonstrations(obs, act, goals, new_goal, meta)
 
 
+def waiting_steps(demos: Demonstrations) -> np.ndarray:
+    """[N] bool: the steps on which the expert had already reached its current goal and waits for
+    the next one (``dwell_steps``). None in D4RL's stream, where the goal changes on arrival.
+
+    Step t moves obs[t] to obs[t + 1], and the arrival test of :func:`generate_demonstrations`
+    reads obs[t + 1] against goals[t]; the steps after the first step of a goal that passed it,
+    up to the next goal, are the wait (recomputed on the stored float32 states)."""
+    obs = demos.observations.astype(np.float64)
+    arrived = np.zeros(len(demos), bool)
+    arrived[:-1] = ((np.linalg.norm(obs[1:, :2] - demos.goals[:-1], axis=1) < ARRIVAL_DISTANCE)
+                    & (np.linalg.norm(obs[1:, 2:], axis=1) < ARRIVAL_SPEED))
+    waiting = np.zeros(len(demos), bool)
+    starts = np.r_[np.flatnonzero(demos.new_goal), len(demos)]
+    for a, b in zip(starts[:-1], starts[1:]):
+        hit = np.flatnonzero(arrived[a:b])
+        if hit.size:
+            waiting[a + hit[0] + 1:b] = True
+    return waiting
+
+
 # ----------------------------------------------------------------- file format
 def _checksum(arrays: dict, meta_json: str) -> str:
     h = hashlib.sha256()

@@ -314,3 +314,18 @@ def test_waits_at_goal_on_a_hand_made_stream():
     for bad in ({"goal_xy": (1.0,)}, {"goal_xy": (np.nan, 0.0)}, {"radius": 0}, {"radius": True}):
         with pytest.raises(ValueError, match="goal_xy|radius"):
             waits_at_goal(d, 4, **{"goal_xy": (9.0, 0.0), **bad})
+
+
+def test_waiting_steps_are_the_holds(demos):
+    from chdlite.data import waiting_steps
+    assert not waiting_steps(demos).any()                 # D4RL's stream: a goal changes on arrival
+    d = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False, dwell_steps=60)
+    w = waiting_steps(d)
+    starts = np.r_[np.flatnonzero(d.new_goal), 4000]
+    for a, b in zip(starts[:-2], starts[1:-1]):
+        o, g = d.observations[a + 1:b + 1], d.goals[a]
+        arrived = ((np.linalg.norm(o[:, :2] - g, axis=1) < ARRIVAL_DISTANCE)
+                   & (np.linalg.norm(o[:, 2:], axis=1) < ARRIVAL_SPEED))
+        first = a + int(np.argmax(arrived))               # the step whose result passed the test
+        assert not w[a:first + 1].any() and w[first + 1:b].all()
+    assert 0 < w.mean() < 1

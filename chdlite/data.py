@@ -9,6 +9,7 @@ number of steps before the next goal is drawn (appendix A2.10: windows that arri
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -332,6 +333,14 @@ def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_n
                                     dwell_steps)
     save_demonstrations(path, demos)
     return demos
+
+
+def demonstrations_for(data_cfg, progress: bool = True) -> Demonstrations:
+    """:func:`demonstrations` for a ``configs.DataConfig``: every field of it is an argument here,
+    so a field added to the config reaches the stream (and its cache key) in one place."""
+    if not dataclasses.is_dataclass(data_cfg) or isinstance(data_cfg, type):
+        raise ValueError(f"data_cfg must be a DataConfig, got {data_cfg!r}")
+    return demonstrations(**dataclasses.asdict(data_cfg), progress=progress)
 
 
 def _int(v, name: str) -> int:

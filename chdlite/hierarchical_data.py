@@ -195,9 +195,7 @@ class HierData:
 
     def __init__(self, cfg, normalizer: Optional[windows_lib.Normalizer] = None):
         self.cfg = cfg
-        demos = data_lib.demonstrations(maze=cfg.data.maze, n_steps=cfg.data.n_steps, seed=cfg.data.seed,
-                                        action_noise=cfg.data.action_noise, world=cfg.data.world,
-                                        dwell_steps=cfg.data.dwell_steps)
+        demos = data_lib.demonstrations_for(cfg.data)
         raw = transitions(demos)
         # a given normaliser (a trained model's) scales held-out data as that model saw its own
         self.normalizer = normalizer if normalizer is not None else windows_lib.Normalizer().fit(raw)

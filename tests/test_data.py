@@ -329,3 +329,15 @@ def test_waiting_steps_are_the_holds(demos):
         first = a + int(np.argmax(arrived))               # the step whose result passed the test
         assert not w[a:first + 1].any() and w[first + 1:b].all()
     assert 0 < w.mean() < 1
+
+
+def test_demonstrations_for_a_config_is_the_same_stream(tmp_cache):
+    import chdlite
+    from chdlite.data import demonstrations_for
+
+    dc = chdlite.configs.DataConfig(maze="umaze", n_steps=800, seed=2, dwell_steps=30)
+    np.testing.assert_array_equal(demonstrations_for(dc, progress=False).observations,
+                                  demonstrations("umaze", n_steps=800, seed=2, dwell_steps=30,
+                                                 progress=False).observations)
+    with pytest.raises(ValueError, match="DataConfig"):
+        demonstrations_for({"maze": "umaze"})

@@ -165,9 +165,7 @@ class DiffuserPlanner:
 
 def training_data(cfg):
     """Demonstrations, the fitted normaliser and the valid window starts for a config."""
-    demos = data_lib.demonstrations(maze=cfg.data.maze, n_steps=cfg.data.n_steps, seed=cfg.data.seed,
-                                    action_noise=cfg.data.action_noise, world=cfg.data.world,
-                                    dwell_steps=cfg.data.dwell_steps)
+    demos = data_lib.demonstrations_for(cfg.data)
     normalizer = windows_lib.Normalizer().fit(transitions(demos))
     starts = windows_lib.windows(demos, cfg.horizon)
     return demos, normalizer, starts

@@ -46,6 +46,8 @@ class DataConfig:
     # not D4RL's recipe: on arrival the expert waits up to this many steps (chdlite.data); left
     # out of the keys at 0, as the world
     dwell_steps: int = field(default=0, metadata={"omit_at_default": True})
+    # the share of arrivals that wait (the others change goal at once): mixes the two paces
+    dwell_prob: float = field(default=1.0, metadata={"omit_at_default": True})
 
     def __post_init__(self):
         if self.world not in DEMO_WORLDS:
@@ -53,6 +55,11 @@ class DataConfig:
         if (isinstance(self.dwell_steps, bool) or not isinstance(self.dwell_steps, int)
                 or self.dwell_steps < 0):
             raise ValueError(f"DataConfig.dwell_steps must be a non-negative integer, got {self.dwell_steps!r}")
+        p = self.dwell_prob
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 < p <= 1:
+            raise ValueError(f"DataConfig.dwell_prob must be a number in (0, 1], got {p!r}")
+        if p != 1 and not self.dwell_steps:
+            raise ValueError(f"DataConfig.dwell_prob = {p} needs dwell_steps > 0 (without waits there is nothing to share)")
 
 
 @dataclass(frozen=True)

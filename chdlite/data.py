@@ -95,7 +95,7 @@ class Demonstrations:
 def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
                             action_noise: float = 0.5, max_segment_steps: Optional[int] = None,
                             progress: bool = True, world: str = "pymunk",
-                            dwell_steps: int = 0) -> Demonstrations:
+                            dwell_steps: int = 0, dwell_prob: float = 1.0) -> Demonstrations:
     """Run the noisy expert for ``n_steps`` in one continuous episode of the pymunk twin, or
     (``world="pointmaze"``, a named maze only) of MuJoCo PointMaze, the D4RL recipe on MuJoCo.
 
@@ -108,7 +108,10 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
     ``dwell_steps`` D > 0 (not D4RL's recipe): on arrival the expert keeps driving to the goal it
     reached for d ~ Uniform{0, ..., D} more steps (drawn from the same ``rng``) and only then gets
     a new goal, so the stream holds windows that reach a goal early and wait on it. D = 0 draws
-    nothing extra: the stream is the one the option did not exist for.
+    nothing extra: the stream is the one the option did not exist for. ``dwell_prob`` p < 1 waits
+    after only a share p of the arrivals (one more uniform draw per arrival decides; after the
+    others the goal changes at once, as in D4RL's stream), so the stream mixes the two paces; at
+    p = 1 no draw is made and the stream is the one of ``dwell_steps`` alone.
 
     Returns a :class:`Demonstrations` with N = ``n_steps``.
     """
@@ -120,6 +123,7 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
         max_segment_steps = EPISODE_STEPS.get(layout.name, 300)
     max_segment_steps = positive_int(max_segment_steps, "max_segment_steps")
     dwell_steps = nonnegative_int(dwell_steps, "dwell_steps")
+    dwell_prob = check_dwell_prob(dwell_prob, dwell_steps)
 
     rng = np.random.default_rng(seed)
     if world == "pymunk":
@@ -176,7 +180,9 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
         else:
             arrived = (math.hypot(state[0] - gx, state[1] - gy) < ARRIVAL_DISTANCE
                        and math.hypot(state[2], state[3]) < ARRIVAL_SPEED)
-            if arrived and dwell_steps and t + 1 < n_steps:
+            # the share draw comes first and only when p < 1: at p = 1 the stream is unchanged
+            if (arrived and dwell_steps and t + 1 < n_steps
+                    and (dwell_prob == 1.0 or rng.random() < dwell_prob)):
                 arrivals += 1
                 hold = int(rng.integers(dwell_steps + 1))
                 switch = hold == 0
@@ -203,6 +209,8 @@ def generate_demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0,
         meta["world"] = world       # the twin's files keep the meta they always had
     if dwell_steps:
         meta["dwell_steps"] = dwell_steps
+    if dwell_prob != 1.0:
+        meta["dwell_prob"] = dwell_prob
     env.close()
     return Demonstrations(obs, act, goals, new_goal, meta)
 
@@ -300,7 +308,7 @@ def load_demonstrations(path) -> Demonstrations:
 
 def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_noise: float = 0.5,
                    max_segment_steps: Optional[int] = None, progress: bool = True,
-                   world: str = "pymunk", dwell_steps: int = 0) -> Demonstrations:
+                   world: str = "pymunk", dwell_steps: int = 0, dwell_prob: float = 1.0) -> Demonstrations:
     """:func:`generate_demonstrations`, cached under ``<cache_dir>/data/<maze>-<hash>.npz``.
 
     The hash covers the arguments, the maze grid and ``FORMAT_VERSION``. A cached file that
@@ -318,19 +326,23 @@ def demonstrations(maze="umaze", n_steps: int = 100_000, seed: int = 0, action_n
     dwell_steps = nonnegative_int(dwell_steps, "dwell_steps")
     if dwell_steps:
         key["dwell_steps"] = dwell_steps    # as the world: files without the option keep their names
+    dwell_prob = check_dwell_prob(dwell_prob, dwell_steps)
+    if dwell_prob != 1.0:
+        key["dwell_prob"] = dwell_prob
     path = cache_dir() / "data" / f"{layout.name}-{config_hash(key)}.npz"
     if path.exists():
         demos = load_demonstrations(path)
         got = {k: demos.meta.get(k) for k in ("maze", "n_steps", "seed", "action_noise", "max_segment_steps")}
         got["world"] = demos.meta.get("world", "pymunk")
         got["dwell_steps"] = demos.meta.get("dwell_steps", 0)
-        want = {**{k: key[k] for k in got if k not in ("world", "dwell_steps")}, "world": world,
-                "dwell_steps": dwell_steps}
+        got["dwell_prob"] = demos.meta.get("dwell_prob", 1.0)
+        want = {**{k: key[k] for k in got if k not in ("world", "dwell_steps", "dwell_prob")}, "world": world,
+                "dwell_steps": dwell_steps, "dwell_prob": dwell_prob}
         if got != want:
             raise DatasetError(f"{path}: holds {got}, not the requested {want}")
         return demos
     demos = generate_demonstrations(layout, n_steps, seed, action_noise, max_segment_steps, progress, world,
-                                    dwell_steps)
+                                    dwell_steps, dwell_prob)
     save_demonstrations(path, demos)
     return demos
 
@@ -347,6 +359,18 @@ def _int(v, name: str) -> int:
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
         raise ValueError(f"{name} must be an integer, got {v!r}")
     return int(v)
+
+
+def check_dwell_prob(p, dwell_steps: int) -> float:
+    """``dwell_prob`` as a float in (0, 1]; below 1 it needs ``dwell_steps`` > 0 to act on."""
+    if isinstance(p, (bool, np.bool_)) or not isinstance(p, (int, float, np.integer, np.floating)):
+        raise ValueError(f"dwell_prob must be a number in (0, 1], got {p!r}")
+    p = float(p)
+    if not 0.0 < p <= 1.0:
+        raise ValueError(f"dwell_prob must be in (0, 1], got {p}")
+    if p != 1.0 and not dwell_steps:
+        raise ValueError(f"dwell_prob = {p} needs dwell_steps > 0 (without waits there is nothing to share)")
+    return p
 
 
 def nonnegative_int(v, name: str) -> int:

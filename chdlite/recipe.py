@@ -98,6 +98,16 @@ CANDIDATES = (
     ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 18 subgoals; 400k steps that wait up to L = 528 at each goal",
      {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000, "n_subgoals": 18,
       "data": {"n_steps": 400000, "dwell_steps": 528}}),
+    # A2.10's waiting stream repaired the near starts and broke the far ones (its windows rarely
+    # drive all the way); streams that wait after only a share of the arrivals (dwell_prob) mix
+    # the two paces: the dose between D4RL's stream (no waits) and A2.10's (a wait at every goal).
+    # Scored in appendix A2.11
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k steps that wait up to L = 466 after half the goals",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000,
+      "data": {"n_steps": 400000, "dwell_steps": 466, "dwell_prob": 0.5}}),
+    ("HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k steps that wait up to L = 466 after a quarter of the goals",
+     {"hl_dim": 64, "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 12000,
+      "data": {"n_steps": 400000, "dwell_steps": 466, "dwell_prob": 0.25}}),
 )
 
 

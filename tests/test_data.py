@@ -99,7 +99,37 @@ def test_no_dwelling_is_the_d4rl_stream(demos):
     assert again.meta == demos.meta
 
 
+def test_dwelling_after_a_share_of_the_arrivals(demos):
+    """dwell_prob p < 1: after some arrivals the expert waits (the new goal comes later than the
+    arrival), after the others the goal changes at once; p = 1 is the dwell_steps stream itself."""
+    D = 60
+    full = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False, dwell_steps=D)
+    one = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False, dwell_steps=D, dwell_prob=1.0)
+    np.testing.assert_array_equal(one.observations, full.observations)
+    assert one.meta == full.meta and "dwell_prob" not in full.meta
+    half = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False, dwell_steps=D, dwell_prob=0.5)
+    assert half.meta["dwell_prob"] == 0.5
+    starts = np.r_[np.flatnonzero(half.new_goal), 4000]
+    late = []                        # steps between the first state that passed the test and the new goal
+    for a, b in zip(starts[:-2], starts[1:-1]):
+        o, g = half.observations[a + 1:b + 1], half.goals[a]
+        arrived = ((np.linalg.norm(o[:, :2] - g, axis=1) < ARRIVAL_DISTANCE)
+                   & (np.linalg.norm(o[:, 2:], axis=1) < ARRIVAL_SPEED))
+        late.append(b - (a + 1 + int(np.argmax(arrived))))
+    late = np.array(late)
+    assert late.max() <= D
+    # a goal left at once has its new goal on the step after the arrival (0 here); d = 0 is also
+    # a wait's draw, 1 in D + 1 of them, so the share at 0 is about 1 - p
+    assert 0.3 < np.mean(late == 0) < 0.7 and (late > 0).sum() >= 5
+    waits = generate_demonstrations("umaze", n_steps=4000, seed=3, progress=False, dwell_steps=D)
+    from chdlite.data import waiting_steps
+    assert 0 < waiting_steps(half).mean() < waiting_steps(waits).mean()
+
+
 @pytest.mark.parametrize("kwargs, message", [
+    ({"dwell_steps": 10, "dwell_prob": 0.0}, "dwell_prob"), ({"dwell_steps": 10, "dwell_prob": 1.5}, "dwell_prob"),
+    ({"dwell_steps": 10, "dwell_prob": "half"}, "dwell_prob"), ({"dwell_steps": 10, "dwell_prob": True}, "dwell_prob"),
+    ({"dwell_prob": 0.5}, "needs dwell_steps"),
     ({"n_steps": 0}, "n_steps"), ({"n_steps": 2.5}, "n_steps"), ({"action_noise": -1}, "action_noise"),
     ({"maze": "nope"}, "unknown maze"), ({"max_segment_steps": 0}, "max_segment_steps"),
     ({"dwell_steps": -1}, "dwell_steps"), ({"dwell_steps": 1.5}, "dwell_steps"), ({"dwell_steps": True}, "dwell_steps"),
@@ -295,6 +325,19 @@ def test_dwelling_demonstrations_have_their_own_file_and_keys(tmp_cache):
     for bad in (-1, 2.0, True):
         with pytest.raises(ValueError, match="dwell_steps"):
             chdlite.configs.DataConfig(dwell_steps=bad)
+    # a share of the arrivals: its own file and keys; at 1 the dwell_steps stream's
+    share = demonstrations("umaze", n_steps=1500, seed=1, dwell_steps=40, dwell_prob=0.5, progress=False)
+    assert share.meta["dwell_prob"] == 0.5 and len(list((tmp_cache / "data").glob("*.npz"))) == 3
+    np.testing.assert_array_equal(demonstrations("umaze", n_steps=1500, seed=1, dwell_steps=40, dwell_prob=1.0,
+                                                 progress=False).observations, d.observations)
+    assert "dwell_prob" not in config_to_dict(waits.key("hl"))["data"]
+    mixed = dataclasses.replace(hier, data=dataclasses.replace(hier.data, dwell_steps=40, dwell_prob=0.5))
+    assert config_to_dict(mixed.key("hl"))["data"]["dwell_prob"] == 0.5
+    assert config_hash(config_to_dict(mixed.key("ll"))) != config_hash(config_to_dict(waits.key("ll")))
+    for bad in ({"dwell_prob": 0.5}, {"dwell_steps": 40, "dwell_prob": 0}, {"dwell_steps": 40, "dwell_prob": 2},
+                {"dwell_steps": 40, "dwell_prob": False}):
+        with pytest.raises(ValueError, match="dwell_prob"):
+            chdlite.configs.DataConfig(**bad)
 
 
 def test_waits_at_goal_on_a_hand_made_stream():

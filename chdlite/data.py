@@ -5,7 +5,8 @@ The recipe is D4RL's: one continuous stream (no resets between goals) in which t
 expert drives to a random goal cell, its actions get N(0, noise^2) added and are then clipped
 to [-1, 1], and a new goal is drawn on arrival or after a step limit. One option departs
 from D4RL (off by default): ``dwell_steps`` keeps the expert on a reached goal for a random
-number of steps before the next goal is drawn (appendix A2.10: windows that arrive early and wait).
+number of steps before the next goal is drawn (appendix A2.10: windows that arrive early and wait),
+and ``dwell_prob`` does so after only a share of the arrivals (A2.11: the two paces mixed).
 """
 from __future__ import annotations
 

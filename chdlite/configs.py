@@ -20,6 +20,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Optional, Tuple
 
+from chdlite.data import check_dwell_prob
 from chdlite.envs.maps import ENV_IDS
 from chdlite.self_conditioning import check_supported
 
@@ -55,11 +56,10 @@ class DataConfig:
         if (isinstance(self.dwell_steps, bool) or not isinstance(self.dwell_steps, int)
                 or self.dwell_steps < 0):
             raise ValueError(f"DataConfig.dwell_steps must be a non-negative integer, got {self.dwell_steps!r}")
-        p = self.dwell_prob
-        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0 < p <= 1:
-            raise ValueError(f"DataConfig.dwell_prob must be a number in (0, 1], got {p!r}")
-        if p != 1 and not self.dwell_steps:
-            raise ValueError(f"DataConfig.dwell_prob = {p} needs dwell_steps > 0 (without waits there is nothing to share)")
+        try:
+            check_dwell_prob(self.dwell_prob, self.dwell_steps)
+        except ValueError as e:
+            raise ValueError(f"DataConfig.{e}") from None
 
 
 @dataclass(frozen=True)

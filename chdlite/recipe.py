@@ -111,7 +111,7 @@ CANDIDATES = (
     # every candidate above keeps the HL's two-level U-Net (width 64 x (1, 2)); their plans still
     # put a subgoal inside a wall in over half of the validation plans, and twice the steps did
     # not change the test rate. A third level (x (1, 2, 4), four times the weights) at half the
-    # steps costs about what the registered HL's 12 000 steps cost. Scored in appendix A2.12
+    # steps costs somewhat more than the registered HL's 12 000 steps. Scored in appendix A2.12
     ("HL: width 64 x (1, 2, 4), lr 3e-3, batch 256, 6000 steps",
      {"hl_dim": 64, "hl_dim_mults": (1, 2, 4), "batch_size": 256, "hl_lr": 3e-3, "hl_train_steps": 6000}),
 )

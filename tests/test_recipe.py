@@ -67,6 +67,22 @@ def test_large_hl_recipe_changes_only_the_hl_and_the_search_starts_from_the_shar
     assert recipe.starting_point("medium") == {} and recipe.starting_point("large", "full") == {}
 
 
+def test_every_candidate_is_a_distinct_large_config_whose_hl_builds():
+    import chdlite
+    from chdlite.planners.hierarchy import build_hl
+    names = [n for n, _ in recipe.CANDIDATES]
+    assert len(set(names)) == len(names)
+    hl_keys = set()
+    for name, model in recipe.CANDIDATES:
+        cfg = chdlite.configs.get("bhd-large", "default", **{**recipe.starting_point("large"), **model})
+        for k, v in model.items():            # each field the candidate names reaches the config
+            assert k == "data" or getattr(cfg, k) == v, (name, k)
+        assert build_hl(cfg).horizon == cfg.n_subgoals
+        hl_keys.add(json.dumps(cfg.key("hl"), sort_keys=True, default=str))
+    # each candidate changes something the HL's cache key holds, so each trains its own HL
+    assert len(hl_keys) == len(names)
+
+
 def test_load_appends_partial_runs_with_their_own_commit_and_refuses_mismatched_parts(tmp_path):
     base = {"maze": "large", "budget": "default", "val_seed": VAL_SEED, "val_episodes": 30, "commit": "aaa",
             "machine": {"cpu_count": 2}, "dirty": False, "command": "main",

@@ -76,7 +76,9 @@ def test_every_candidate_is_a_distinct_large_config_whose_hl_builds():
     for name, model in recipe.CANDIDATES:
         cfg = chdlite.configs.get("bhd-large", "default", **{**recipe.starting_point("large"), **model})
         for k, v in model.items():            # each field the candidate names reaches the config
-            assert k == "data" or getattr(cfg, k) == v, (name, k)
+            fields = v.items() if k == "data" else [(k, v)]
+            owner = cfg.data if k == "data" else cfg
+            assert all(getattr(owner, f) == x for f, x in fields), (name, k)
         assert build_hl(cfg).horizon == cfg.n_subgoals
         hl_keys.add(json.dumps(cfg.key("hl"), sort_keys=True, default=str))
     # each candidate changes something the HL's cache key holds, so each trains its own HL

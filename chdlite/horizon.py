@@ -135,13 +135,13 @@ def run(maze: str, *, candidate: Optional[str] = None, slacks: Sequence[float] =
     check_seed_split(test_seed, test_episodes, val_seed, val_episodes)
     if not slacks:
         raise ValueError("slacks must name at least one slack")
-    model = {}
-    if candidate is not None:
+    if candidate is None:
+        cfg = chdlite.configs.get(f"bhd-{maze}", budget, **(overrides or {}))
+    else:
         names = dict(recipe.CANDIDATES)
         if candidate not in names:
             raise ValueError(f"candidate must be a name of recipe.CANDIDATES, got {candidate!r}")
-        model = {**recipe.starting_point(maze, budget), **names[candidate]}
-    cfg = chdlite.configs.get(f"bhd-{maze}", budget, **{**model, **(overrides or {})})
+        cfg = recipe.candidate_config(maze, names[candidate], budget, **(overrides or {}))
     fixed = chdlite.train(cfg, progress=progress).with_options(classifier="none")
     layout = get_layout(maze)
     cells = [c for c in layout.free_cells if c != tuple(GOAL_CELLS[maze])]

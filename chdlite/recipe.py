@@ -153,6 +153,12 @@ def starting_point(maze: str, budget: str = "default") -> dict:
     return {k: fields[k].default for k in hier_configs.HL_RECIPES.get(maze, {})}
 
 
+def candidate_config(maze: str, model: dict, budget: str = "default", **overrides):
+    """The ``bhd-<maze>`` config of a candidate: its ``model`` fields (a row of
+    :data:`CANDIDATES`) on the shared CPU recipe (:func:`starting_point`), then ``overrides``."""
+    return chdlite.configs.get(f"bhd-{maze}", budget, **{**starting_point(maze, budget), **model, **overrides})
+
+
 def plans_with_subgoal_in_wall(coh) -> float:
     """Share of plans (rows of ``coherence.scores_coherence``) with an inner subgoal in a wall."""
     return float(np.mean([(r["subgoals_in_walls"] or 0) > 0 for r in coh]))
@@ -206,7 +212,7 @@ def run(maze: str, candidates=CANDIDATES, *, val_episodes: int = 30, val_seed: i
     if expert_row:           # the first candidate's LL between the expert's subgoals
         rows.insert(1, (f"{candidates[0][0]}: LL between expert subgoals", candidates[0][1], True))
     for name, model, expert in rows:
-        cfg = chdlite.configs.get(f"bhd-{maze}", budget, **{**starting_point(maze, budget), **model})
+        cfg = candidate_config(maze, model, budget)
         t0 = time.perf_counter()
         planner = chdlite.train(cfg, progress=progress)
         load_s = time.perf_counter() - t0

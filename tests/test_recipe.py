@@ -68,13 +68,12 @@ def test_large_hl_recipe_changes_only_the_hl_and_the_search_starts_from_the_shar
 
 
 def test_every_candidate_is_a_distinct_large_config_whose_hl_builds():
-    import chdlite
     from chdlite.planners.hierarchy import build_hl
     names = [n for n, _ in recipe.CANDIDATES]
     assert len(set(names)) == len(names)
     hl_keys = set()
     for name, model in recipe.CANDIDATES:
-        cfg = chdlite.configs.get("bhd-large", "default", **{**recipe.starting_point("large"), **model})
+        cfg = recipe.candidate_config("large", model)
         for k, v in model.items():            # each field the candidate names reaches the config
             fields = v.items() if k == "data" else [(k, v)]
             owner = cfg.data if k == "data" else cfg

@@ -188,9 +188,14 @@ def run(maze: str, candidate: str, *, split: str, episodes: int, n: int, out: Op
     return res
 
 
-def load(maze: str, split: str, folder: Optional[Path] = None) -> Optional[dict]:
-    """The committed record ``candidates-default-<maze>-<split>.json``, or None."""
-    path = Path(folder or REPO_ROOT / "results") / f"candidates-default-{maze}-{split}.json"
+def record_name(maze: str, split: str, tag: str = "") -> str:
+    """``candidates-default-<maze>[-<tag>]-<split>.json``: a record's file name in results/."""
+    return f"candidates-default-{maze}{'-' + tag if tag else ''}-{split}.json"
+
+
+def load(maze: str, split: str, tag: str = "", folder: Optional[Path] = None) -> Optional[dict]:
+    """The committed record :func:`record_name` (maze, split, tag), or None."""
+    path = Path(folder or REPO_ROOT / "results") / record_name(maze, split, tag)
     if not path.exists():
         return None
     return json.loads(path.read_text())
@@ -203,10 +208,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--split", required=True, choices=["val", "test"])
     ap.add_argument("--episodes", type=int, required=True)
     ap.add_argument("--n", type=int, default=8, help="plans per episode")
+    ap.add_argument("--tag", default="", help="a word in the default file name, for a second candidate")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    out = Path(a.out) if a.out else REPO_ROOT / "results" / f"candidates-default-{a.maze}-{a.split}.json"
+    out = Path(a.out) if a.out else REPO_ROOT / "results" / record_name(a.maze, a.split, a.tag)
     run(a.maze, a.candidate, split=a.split, episodes=a.episodes, n=a.n, out=out, progress=True,
         command="python -m chdlite.candidates " + " ".join(sys.argv[1:]))
     print(f"wrote {out}")

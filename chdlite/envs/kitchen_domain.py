@@ -324,7 +324,7 @@ def decode_action(tokens) -> Tuple[str, str]:
 
 
 def state_text(state) -> str:
-    """One "Object Value" line per row (the prototype's text format)."""
+    """One "Object Value" line per row: the state as text a reader (or a language model) reads."""
     s = check_state(state)
     return "\n".join(f"{r} {ROWS[r][int(s[i])]}" for i, r in enumerate(ROW_NAMES))
 

@@ -135,6 +135,15 @@ def score_candidates(planner, *, episodes: int, seed: int, n: int, progress: boo
     return {"seed": int(seed), "n": int(n), "episodes": out}
 
 
+def plan_table(record: dict, field: str) -> np.ndarray:
+    """One field of every plan of a :func:`score_candidates` record, [episodes, n] (for example
+    ``"success"``, or ``"subgoals_in_walls"`` compared with 0 by the caller)."""
+    eps = record["episodes"]
+    if eps and field not in eps[0]["candidates"][0]:
+        raise ValueError(f"a plan of this record has no field {field!r}; it has {sorted(eps[0]['candidates'][0])}")
+    return np.array([[c[field] for c in ep["candidates"]] for ep in eps])
+
+
 def pick(record: dict, score: str, m: int) -> dict:
     """The rule "best of the first ``m`` candidates by ``score``" (``"first"``: candidate 0, the
     planner's usual plan; ``"any"``: a successful one if there is one, the oracle ceiling) on a

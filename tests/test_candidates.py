@@ -66,3 +66,12 @@ def test_bad_arguments_are_refused_by_name():
         candidates.run("large", "no such recipe", split="val", episodes=1, n=1)
     with pytest.raises(ValueError, match="split must be"):
         candidates.run("large", candidates.recipe.CANDIDATES[0][0], split="train", episodes=1, n=1)
+
+
+def test_plan_table_is_episodes_by_plans_and_names_a_missing_field():
+    r = _record()
+    t = candidates.plan_table(r, "success")
+    assert t.shape == (2, 3) and t.tolist() == [[False, True, True], [True, False, False]]
+    assert candidates.plan_table(r, "d4rl")[1, 2] == 20.0
+    with pytest.raises(ValueError, match="no field 'walls'"):
+        candidates.plan_table(r, "walls")

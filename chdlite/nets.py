@@ -31,8 +31,44 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
+class _MishFunction(torch.autograd.Function):
+    """mish(x) = x tanh(softplus(x)) through one exponential, and its derivative.
+
+    With e = exp(x) and n = e (e + 2) = (1 + e)^2 - 1, tanh(softplus(x)) = n / (n + 2) exactly;
+    for x > 20 that ratio is 1 in float32, so x is clamped there before exp (no overflow).
+    d mish / dx = s + x sigmoid(x) (1 - s^2) with s = tanh(softplus(x)).
+    """
+
+    @staticmethod
+    def forward(ctx, x):
+        e = x.clamp(max=20.0).exp_()
+        n = (e + 2.0).mul_(e)
+        s = n.div_(n + 2.0)
+        ctx.save_for_backward(x, s)
+        return x * s
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, s = ctx.saved_tensors
+        return (1.0 - s * s).mul_(torch.sigmoid(x)).mul_(x).add_(s).mul_(grad)
+
+
+class Mish(nn.Module):
+    """Mish (Misra 2019), x tanh(softplus(x)), the activation of Diffuser's U-Net; no weights.
+
+    The same function as ``torch.nn.Mish`` up to float32 rounding, computed through one
+    exponential and a few multiply-adds, where ATen's CPU kernel evaluates three transcendental
+    functions per element (tanh, log1p, exp) and its backward as many again: in a small U-Net on
+    a CPU the activation is a large share of a step (``benchmarks/activation.py`` times both).
+    A drop-in replacement: a network's ``state_dict`` is the same with either.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        return _MishFunction.apply(x)
+
+
 def _time_mlp(dim: int, out: int) -> nn.Module:
-    return nn.Sequential(SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, out))
+    return nn.Sequential(SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), Mish(), nn.Linear(4 * dim, out))
 
 
 class Conv1dBlock(nn.Module):
@@ -43,7 +79,7 @@ class Conv1dBlock(nn.Module):
         self.block = nn.Sequential(
             nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(min(n_groups, c_out), c_out),
-            nn.Mish(),
+            Mish(),
         )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -57,7 +93,7 @@ class ResidualTemporalBlock(nn.Module):
         super().__init__()
         self.b0 = Conv1dBlock(c_in, c_out, kernel_size, n_groups)
         self.b1 = Conv1dBlock(c_out, c_out, kernel_size, n_groups)
-        self.emb = nn.Sequential(nn.Mish(), nn.Linear(emb_dim, c_out))
+        self.emb = nn.Sequential(Mish(), nn.Linear(emb_dim, c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: Tensor, emb: Tensor) -> Tensor:
@@ -72,7 +108,7 @@ class _Embedding(nn.Module):
         super().__init__()
         self.time = _time_mlp(dim, dim)
         self.cond_dim = cond_dim
-        self.cond = nn.Sequential(nn.Linear(cond_dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)) if cond_dim else None
+        self.cond = nn.Sequential(nn.Linear(cond_dim, 4 * dim), Mish(), nn.Linear(4 * dim, dim)) if cond_dim else None
 
     def forward(self, t: Tensor, cond: Optional[Tensor], batch: int) -> Tensor:
         if t.shape != (batch,):
@@ -173,7 +209,7 @@ class MLPDenoiser(nn.Module):
         n = horizon * transition_dim
         self.embed = _Embedding(emb_dim, cond_dim)
         self.inp = nn.Linear(n + emb_dim, hidden)
-        self.blocks = nn.ModuleList([nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.Mish(),
+        self.blocks = nn.ModuleList([nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), Mish(),
                                                    nn.Linear(hidden, hidden)) for _ in range(depth)])
         self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, n))
 
@@ -206,7 +242,7 @@ class ValueNet(nn.Module):
                 nn.Conv1d(co, co, 3, stride=2, padding=1),
             ]))
             h = (h + 1) // 2
-        self.head = nn.Sequential(nn.Linear(dims[-1] * h + dim, 256), nn.Mish(), nn.Linear(256, 1))
+        self.head = nn.Sequential(nn.Linear(dims[-1] * h + dim, 256), Mish(), nn.Linear(256, 1))
 
     def forward(self, x: Tensor, t: Tensor, cond: Optional[Tensor] = None) -> Tensor:
         _check_x(x, self.horizon, self.transition_dim, "ValueNet")
@@ -227,7 +263,7 @@ class MLPValue(nn.Module):
         self.embed = _Embedding(emb_dim, cond_dim)
         layers, n = [], horizon * transition_dim + emb_dim
         for _ in range(depth):
-            layers += [nn.Linear(n, hidden), nn.Mish()]
+            layers += [nn.Linear(n, hidden), Mish()]
             n = hidden
         self.net = nn.Sequential(*layers, nn.Linear(n, 1))
 

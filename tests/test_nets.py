@@ -1,0 +1,51 @@
+"""The networks' activation: chdlite.nets.Mish is torch's Mish, value and gradient."""
+import pytest
+import torch
+
+from chdlite import nets
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 3e-6), (torch.float64, 1e-12)])
+def test_mish_matches_torch_in_value_and_gradient(dtype, tol):
+    # far tails included: exp would overflow past x = 88 (float32) without the clamp
+    x = torch.cat([torch.linspace(-120.0, 120.0, 20_001, dtype=dtype),
+                   torch.tensor([0.0, 19.99, 20.0, 20.01, -1e4, 1e4], dtype=dtype)]).requires_grad_(True)
+    y = nets.Mish()(x)
+    (g,) = torch.autograd.grad(y.sum(), x)
+    y_ref = torch.nn.functional.mish(x)
+    (g_ref,) = torch.autograd.grad(y_ref.sum(), x)
+    assert torch.isfinite(y).all() and torch.isfinite(g).all()
+    assert torch.allclose(y, y_ref, atol=tol, rtol=tol)
+    assert torch.allclose(g, g_ref, atol=tol, rtol=tol)
+
+
+def test_mish_gradient_is_the_derivative_of_its_value():
+    x = (torch.randn(64, dtype=torch.float64) * 4).requires_grad_(True)
+    assert torch.autograd.gradcheck(nets.Mish(), (x,))
+
+
+def test_mish_keeps_the_input_and_the_backward_grad_untouched():
+    # the in-place steps act on fresh tensors only
+    x = torch.randn(3, 5, requires_grad=True)
+    x_before = x.detach().clone()
+    grad = torch.randn(3, 5)
+    grad_before = grad.clone()
+    nets.Mish()(x).backward(grad)
+    assert torch.equal(x.detach(), x_before) and torch.equal(grad, grad_before)
+
+
+def test_a_unet_loads_weights_saved_with_torchs_mish():
+    torch.manual_seed(0)
+    ours = nets.TemporalUnet(horizon=16, transition_dim=6, dim=8, dim_mults=(1, 2), cond_dim=4)
+    theirs = nets.TemporalUnet(horizon=16, transition_dim=6, dim=8, dim_mults=(1, 2), cond_dim=4)
+    n_swapped = 0
+    for module in theirs.modules():
+        for name, child in list(module.named_children()):
+            if isinstance(child, nets.Mish):
+                setattr(module, name, torch.nn.Mish())
+                n_swapped += 1
+    assert n_swapped > 0
+    theirs.load_state_dict(ours.state_dict(), strict=True)
+    x, t, c = torch.randn(2, 16, 6), torch.tensor([1, 7]), torch.randn(2, 4)
+    with torch.no_grad():
+        assert torch.allclose(ours(x, t, c), theirs(x, t, c), atol=1e-5)

@@ -4,7 +4,8 @@
     python benchmarks/activation.py --threads 2 --repeats 50
 
 Two tables: forward and forward + backward of the activation alone on the tensor shapes a
-U-maze Diffuser training batch has at its three U-Net levels, and one optimizer step of that
+U-maze Diffuser training batch has at its three U-Net levels (and one shape of a plan's batch of
+one, where ``nets.Mish`` uses torch's kernel itself), and one optimizer step of that
 whole network (``configs.get("diffuser-umaze")``, untrained weights, a random batch) with either
 activation. Medians of ``--repeats`` after ``--warmup``, the two variants interleaved so that a
 busy machine slows both alike. Also prints the largest difference between the two activations
@@ -75,8 +76,10 @@ def main(argv=None) -> int:
     print(f"\n{'activation on [B, C, L]':28s} {'torch fwd ms':>13s} {'chdlite fwd ms':>15s} "
           f"{'torch f+b ms':>13s} {'chdlite f+b ms':>15s}")
     acts = {"torch": torch.nn.Mish(), "chdlite": nets.Mish()}
-    for k, mult in enumerate(cfg.dim_mults):
-        shape = (B, cfg.dim * mult, H // 2 ** k)
+    # the three levels of a training batch, then one level of a plan's batch of one (below
+    # nets.Mish's `small` threshold, where it hands over to torch's kernel)
+    shapes = [(B, cfg.dim * mult, H // 2 ** k) for k, mult in enumerate(cfg.dim_mults)] + [(1, cfg.dim, H)]
+    for shape in shapes:
         xs = torch.randn(shape, requires_grad=True)
         grad = torch.randn(shape)
         fwd = interleaved_medians({n: (lambda f=f: f(xs.detach())) for n, f in acts.items()}, a.repeats, a.warmup)

@@ -31,19 +31,22 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
-class _MishFunction(torch.autograd.Function):
-    """mish(x) = x tanh(softplus(x)) through one exponential, and its derivative.
+def _tanh_softplus(x: Tensor) -> Tensor:
+    """tanh(softplus(x)) = n / (n + 2) with e = exp(x) and n = e (e + 2) = (1 + e)^2 - 1.
 
-    With e = exp(x) and n = e (e + 2) = (1 + e)^2 - 1, tanh(softplus(x)) = n / (n + 2) exactly;
-    for x > 20 that ratio is 1 in float32, so x is clamped there before exp (no overflow).
-    d mish / dx = s + x sigmoid(x) (1 - s^2) with s = tanh(softplus(x)).
-    """
+    For x > 20 the ratio is 1 in float32 and float64 alike, so x is clamped there before exp
+    (no overflow)."""
+    e = x.clamp(max=20.0).exp_()
+    n = (e + 2.0).mul_(e)
+    return n.div_(n + 2.0)
+
+
+class _MishFunction(torch.autograd.Function):
+    """mish(x) = x s with s = tanh(softplus(x)); d mish / dx = s + x sigmoid(x) (1 - s^2)."""
 
     @staticmethod
     def forward(ctx, x):
-        e = x.clamp(max=20.0).exp_()
-        n = (e + 2.0).mul_(e)
-        s = n.div_(n + 2.0)
+        s = _tanh_softplus(x)
         ctx.save_for_backward(x, s)
         return x * s
 
@@ -56,15 +59,28 @@ class _MishFunction(torch.autograd.Function):
 class Mish(nn.Module):
     """Mish (Misra 2019), x tanh(softplus(x)), the activation of Diffuser's U-Net; no weights.
 
-    The same function as ``torch.nn.Mish`` up to float32 rounding, computed through one
-    exponential and a few multiply-adds, where ATen's CPU kernel evaluates three transcendental
-    functions per element (tanh, log1p, exp) and its backward as many again: in a small U-Net on
-    a CPU the activation is a large share of a step (``benchmarks/activation.py`` times both).
-    A drop-in replacement: a network's ``state_dict`` is the same with either.
+    The same function as ``torch.nn.Mish`` up to float32 rounding. On a tensor of at least
+    ``small`` elements (a training batch) it is computed through one exponential and a few
+    multiply-adds, where ATen's CPU kernel evaluates three transcendental functions per element
+    (tanh, log1p, exp) and its backward as many again: in a small U-Net on a CPU the activation
+    is a large share of a training step. On smaller tensors (a plan's batch of one) those few
+    extra ops cost more in per-call overhead than they save, so ATen's kernel runs there.
+    ``benchmarks/activation.py`` times both. A drop-in replacement: a network's
+    ``state_dict`` is the same with either.
     """
 
+    def __init__(self, small: int = 8192):
+        super().__init__()
+        if isinstance(small, bool) or not isinstance(small, int) or small < 0:
+            raise ValueError(f"small must be a non-negative integer (elements), got {small!r}")
+        self.small = small
+
     def forward(self, x: Tensor) -> Tensor:
-        return _MishFunction.apply(x)
+        if x.numel() < self.small:
+            return nn.functional.mish(x)
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _MishFunction.apply(x)
+        return x * _tanh_softplus(x)
 
 
 def _time_mlp(dim: int, out: int) -> nn.Module:

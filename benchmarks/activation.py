@@ -16,38 +16,20 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from chdlite import configs, nets  # noqa: E402
+from chdlite import configs, latency, nets  # noqa: E402
 from chdlite.planners import diffuser  # noqa: E402
 
 
 def interleaved_medians(fns: dict, repeats: int, warmup: int) -> dict:
-    """name -> median seconds of fn(), each round calling every fn once in turn."""
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    times = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(v) for name, v in times.items()}
-
-
-def swap_activation(net: torch.nn.Module, make) -> torch.nn.Module:
-    """``net`` with every Mish module (either kind) replaced by ``make()``, in place."""
-    for module in net.modules():
-        for name, child in list(module.named_children()):
-            if isinstance(child, (torch.nn.Mish, nets.Mish)):
-                setattr(module, name, make())
-    return net
+    """name -> median seconds of fn(), the calls interleaved (``chdlite.latency.time_calls``)."""
+    latency.time_calls(fns, warmup)
+    return {name: statistics.median(v) for name, v in latency.time_calls(fns, repeats).items()}
 
 
 def main(argv=None) -> int:
@@ -90,7 +72,7 @@ def main(argv=None) -> int:
 
     torch.manual_seed(0)
     net_new, _ = diffuser.build(cfg)
-    net_old = swap_activation(diffuser.build(cfg)[0], torch.nn.Mish)
+    net_old = nets.with_torch_mish(diffuser.build(cfg)[0])
     net_old.load_state_dict(net_new.state_dict())
     x0 = torch.randn(B, H, 6)
     t = torch.randint(1, cfg.n_diffusion_steps + 1, (B,))

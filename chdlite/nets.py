@@ -83,6 +83,16 @@ class Mish(nn.Module):
         return x * _tanh_softplus(x)
 
 
+def with_torch_mish(net: nn.Module) -> nn.Module:
+    """``net`` with every :class:`Mish` replaced by ``torch.nn.Mish``, in place (the reference
+    that ``benchmarks/activation.py`` and the tests compare against); returns ``net``."""
+    for module in net.modules():
+        for name, child in list(module.named_children()):
+            if isinstance(child, Mish):
+                setattr(module, name, nn.Mish())
+    return net
+
+
 def _time_mlp(dim: int, out: int) -> nn.Module:
     return nn.Sequential(SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), Mish(), nn.Linear(4 * dim, out))
 

@@ -61,13 +61,10 @@ def test_a_unet_loads_weights_saved_with_torchs_mish():
     torch.manual_seed(0)
     ours = nets.TemporalUnet(horizon=16, transition_dim=6, dim=8, dim_mults=(1, 2), cond_dim=4)
     theirs = nets.TemporalUnet(horizon=16, transition_dim=6, dim=8, dim_mults=(1, 2), cond_dim=4)
-    n_swapped = 0
-    for module in theirs.modules():
-        for name, child in list(module.named_children()):
-            if isinstance(child, nets.Mish):
-                setattr(module, name, torch.nn.Mish())
-                n_swapped += 1
-    assert n_swapped > 0
+    assert any(isinstance(m, nets.Mish) for m in theirs.modules())
+    nets.with_torch_mish(theirs)
+    assert not any(isinstance(m, nets.Mish) for m in theirs.modules())
+    assert any(isinstance(m, torch.nn.Mish) for m in theirs.modules())
     theirs.load_state_dict(ours.state_dict(), strict=True)
     x, t, c = torch.randn(2, 16, 6), torch.tensor([1, 7]), torch.randn(2, 4)
     with torch.no_grad():

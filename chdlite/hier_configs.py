@@ -164,6 +164,10 @@ class HierConfig:
     trace: bool = _sampling(True)              # run the HL / LL denoisers as torch.jit traces when planning
     ll_guidance_weight: float = _sampling(1.0)  # classifier-free guidance weight w on the LL's pair (1: none)
     ll_resample: int = _sampling(1)            # CHD: RePaint-style passes per LL step (1: none)
+    # alpha: the HL chain's Gaussian draws (tau^g_T and every step's z) scaled by alpha, the
+    # "low-temperature sampling" of Decision Diffuser's public code (alpha = 0.5 there); 1 is the
+    # paper's DDPM reverse process. Not the paper's when != 1: label the numbers.
+    hl_noise_scale: float = _sampling(1.0)
 
     LABEL_FIELDS = ("name", "budget")
 
@@ -196,6 +200,10 @@ class HierConfig:
             raise ValueError(f"hl_lr_schedule must be one of {LR_SCHEDULES}, got {self.hl_lr_schedule!r}")
         if self.hl_ema_decay is not None and not 0.0 <= self.hl_ema_decay < 1.0:
             raise ValueError(f"hl_ema_decay must be in [0, 1) or None, got {self.hl_ema_decay!r}")
+        if not (isinstance(self.hl_noise_scale, (int, float)) and not isinstance(self.hl_noise_scale, bool)
+                and math.isfinite(self.hl_noise_scale) and 0.0 <= self.hl_noise_scale <= 1.0):
+            raise ValueError(f"hl_noise_scale (alpha, the HL's noise scale) must be a number in [0, 1], "
+                             f"got {self.hl_noise_scale!r}")
         if not 0.0 <= self.cls_mismatch < 1.0:
             raise ValueError(f"cls_mismatch must be in [0, 1), got {self.cls_mismatch}")
         if self.cls_mismatch > 0 and self.segment_reward != "subgoal":

@@ -1,6 +1,7 @@
 """Planners: deterministic plans, shapes and input checks on tiny configs; the chapter-03 claim."""
 import numpy as np
 import pytest
+import torch
 
 import chdlite
 from chdlite.planners import diffuser, jdm
@@ -89,3 +90,40 @@ def test_repaint_resampling_is_off_by_default_and_deterministic(isolated_cache):
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="ll_resample"):
             dataclasses.replace(p.cfg, ll_resample=bad)
+
+
+def test_hl_noise_scale_scales_only_the_hl_draws_and_zero_makes_the_subgoals_seed_free(isolated_cache):
+    import dataclasses
+    import chdlite
+    from chdlite import temperature
+    tiny = dict(train_steps=4, cls_train_steps=4, n_diffusion_steps=3, n_subgoals=3, h=8, hl_dim=8,
+                hl_dim_mults=(1, 2), ll_dim=8, ll_dim_mults=(1, 2), cls_dim=8, cls_dim_mults=(1, 2), cls_hidden=16,
+                batch_size=4, ll_batch_size=4, cls_batch_size=4, data=dict(n_steps=3000), snapshot_every=0,
+                classifier="none")
+    p = chdlite.train(chdlite.configs.get("bhd-umaze", **tiny), progress=False)
+    assert p.cfg.hl_noise_scale == 1.0                              # the paper's DDPM by default
+    z, z_half = p.noise(5), p.with_options(hl_noise_scale=0.5).noise(5)
+    torch.testing.assert_close(z_half.g_T, 0.5 * z.g_T)
+    torch.testing.assert_close(z_half.z_g, 0.5 * z.z_g)
+    torch.testing.assert_close(z_half.x_T, z.x_T)                   # the LL's draws are never scaled
+    torch.testing.assert_close(z_half.z_x, z.z_x)
+    obs, goal = np.array([-1.0, -1.0, 0.0, 0.0]), np.array([-1.0, 1.0])
+    np.testing.assert_array_equal(p.plan(obs, goal, seed=2).states,
+                                  p.with_options(hl_noise_scale=1.0).plan(obs, goal, seed=2).states)
+    cold = p.with_options(hl_noise_scale=0.0)
+    a, b = cold.plan(obs, goal, seed=2), cold.plan(obs, goal, seed=3)
+    np.testing.assert_array_equal(a.subgoals, b.subgoals)           # alpha = 0: no HL noise at all
+    assert not np.array_equal(a.states, b.states)                   # the LL still draws its own
+    warm_a, warm_b = p.plan(obs, goal, seed=2), p.plan(obs, goal, seed=3)
+    assert not np.array_equal(warm_a.subgoals, warm_b.subgoals)
+    for bad in (-0.1, 1.5, float("nan"), True, "0.5"):
+        with pytest.raises(ValueError, match="hl_noise_scale"):
+            dataclasses.replace(p.cfg, hl_noise_scale=bad)
+    # the experiment's grid: alpha-major, the baseline alpha always in it
+    g = temperature.grid((1.0, 0.5), ({"lambda_g": 0.1}, {"lambda_g": 1.0}))
+    assert g == ({"hl_noise_scale": 1.0, "lambda_g": 0.1}, {"hl_noise_scale": 1.0, "lambda_g": 1.0},
+                 {"hl_noise_scale": 0.5, "lambda_g": 0.1}, {"hl_noise_scale": 0.5, "lambda_g": 1.0})
+    with pytest.raises(ValueError, match="must include 1.0"):
+        temperature.grid((0.5, 0.25))
+    with pytest.raises(ValueError, match="distinct"):
+        temperature.grid((1.0, 1.0))

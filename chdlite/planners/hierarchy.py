@@ -389,8 +389,14 @@ class HierPlanner:
                 plan_endpoint_condition(s0, sg, c.n_segments, c.h, self.layout).to(self.device))
 
     def noise(self, seed: int) -> Noise:
+        """Every draw of the plan with ``seed`` (:class:`Noise`); with ``cfg.hl_noise_scale`` alpha != 1
+        the HL's draws are alpha times the standard ones (low-temperature sampling of tau^g, a
+        named variant; the LL's draws are never scaled)."""
         c = self.cfg
-        return Noise.draw(seed, c.n_subgoals, c.n_segments, c.h, c.n_diffusion_steps, self.device, self.layout)
+        z = Noise.draw(seed, c.n_subgoals, c.n_segments, c.h, c.n_diffusion_steps, self.device, self.layout)
+        if c.hl_noise_scale != 1.0:
+            z = dataclasses.replace(z, g_T=z.g_T * c.hl_noise_scale, z_g=z.z_g * c.hl_noise_scale)
+        return z
 
     def assemble(self, tau_g: Tensor, tau_x: Tensor, info: dict, frames_g=None, frames_x=None):
         """The domain's plan from tau^g_0 [1, K, D_g] and tau^x_0 [N, h, D_x] (and the chains'

@@ -1,0 +1,175 @@
+"""BHD with a colder HL: the subgoal chain's noise scaled by alpha (Appendix A2.15).
+
+Decision Diffuser's public code (Ajay et al., 2023) draws every Gaussian of its reverse process,
+the first x_T included, at half the standard deviation: alpha = 0.5, "low-temperature sampling",
+which gives up some of the samples' diversity for samples nearer the modes. The Large BHD's
+failures are mostly unlucky draws (A2.13: one of eight plans from the same HL works in 98 % of
+the test episodes, a single plan in 87 %), so the question here is whether a colder HL makes
+the one plan BHD tracks a typical one. ``HierConfig.hl_noise_scale`` is alpha: it scales
+tau^g_T and the z of every HL step (``HierPlanner.noise``); alpha = 1 is the paper's DDPM
+reverse process, alpha = 0 the chain of posterior means. The LL's noise is never scaled, and
+nothing is retrained: alpha is a sampling field.
+
+The procedure is the one A2.4 uses for BHD's classifier scale, with alpha as a second axis:
+
+1. validation episodes (seeds ``VAL_SEED``..): every setting of :func:`grid`, alpha in
+   ``alphas`` times lambda_g in ``isolation.BHD_GRID``;
+2. *chosen*: the setting with the best mean validation D4RL score (``isolation.choose``);
+   *baseline*: the same rule over the alpha = 1 settings only (the registered BHD's choice);
+3. test episodes (seeds ``test_seed``.., the isolation table's, which no choice sees): both,
+   paired on the same episodes.
+
+    python -m chdlite.temperature --maze large --val-episodes 100 --test-episodes 200
+
+writes ``results/temperature-<budget>-<maze>.json``; :func:`load` reads it, :func:`table`
+prints it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+import chdlite
+from chdlite import coherence
+from chdlite.envs.maps import get_layout
+from chdlite.evaluation import evaluate
+from chdlite.isolation import BHD_GRID, choose
+from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
+from chdlite.recipe import plans_with_subgoal_in_wall
+from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
+
+ALPHAS = (1.0, 0.75, 0.5, 0.25, 0.0)     # 1: the paper's DDPM; 0.5: Decision Diffuser's
+
+
+def grid(alphas: Sequence[float] = ALPHAS, bhd_grid=BHD_GRID) -> tuple:
+    """Every (alpha, BHD setting) as one sampling override: ``{"hl_noise_scale": a, **s}``,
+    alpha-major, so a tie in :func:`~chdlite.isolation.choose` goes to the warmer (earlier) alpha."""
+    alphas = [float(a) for a in alphas]
+    if not alphas or 1.0 not in alphas:
+        raise ValueError(f"alphas must include 1.0 (the baseline's setting), got {alphas}")
+    if len(set(alphas)) != len(alphas):
+        raise ValueError(f"alphas must be distinct, got {alphas}")
+    return tuple({"hl_noise_scale": a, **s} for a in alphas for s in bhd_grid)
+
+
+def _summary(scores, layout) -> dict:
+    """Per-episode success and D4RL of one evaluation, its start cells, and the share of its
+    plans with an inner subgoal inside a wall (``recipe.plans_with_subgoal_in_wall``)."""
+    return {"success": scores.success, "d4rl": d4rl_scores(scores), "start_cells": scores.start_cells,
+            "subgoal_in_wall_rate": plans_with_subgoal_in_wall(coherence.scores_coherence(scores, layout))}
+
+
+def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL_SEED, test_seed: int = 0,
+        alphas: Sequence[float] = ALPHAS, budget: str = "default", out: Optional[Path] = None,
+        command: str = "", progress: bool = False) -> dict:
+    """Steps 1-3 of the module docstring for the registered ``bhd-<maze>`` (trained if it is not
+    in the cache). The record keeps every validation setting's per-episode scores and both
+    test evaluations, with the paired differences chosen - baseline."""
+    check_seed_split(test_seed, test_episodes, val_seed, val_episodes)
+    settings = grid(alphas)
+    cfg = chdlite.configs.get(f"bhd-{maze}", budget)
+    layout = get_layout(maze)
+    planner = chdlite.train(cfg, progress=progress)
+    t0 = time.perf_counter()
+    commit, dirty = git_state()
+    res = {"maze": maze, "budget": budget, "config": cfg.name, "commit": commit, "dirty": dirty,
+           "machine": machine_info(), "command": command, "alphas": [float(a) for a in alphas],
+           "grid": list(settings), "val_seed": val_seed, "val_episodes": val_episodes,
+           "test_seed": test_seed, "test_episodes": test_episodes, "validation": [], "test": {}}
+    memo = {}
+
+    def val(setting):
+        key = json.dumps(setting, sort_keys=True)
+        if key not in memo:
+            memo[key] = evaluate(planner.with_options(**setting), cfg.env_id, episodes=val_episodes,
+                                 seed=val_seed, reference=False, progress=progress)
+            res["validation"].append({"setting": setting, **_summary(memo[key], layout)})
+            if out is not None:
+                write_json_atomic(out, jsonable(res))
+        return memo[key]
+
+    chosen, _ = choose(planner, settings, cfg.env_id, val_episodes, val_seed, scores=val)
+    warm = tuple(s for s in settings if s["hl_noise_scale"] == 1.0)
+    baseline, _ = choose(planner, warm, cfg.env_id, val_episodes, val_seed, scores=val)
+    tested = {}
+    for role, setting in (("baseline", baseline), ("chosen", chosen)):
+        key = json.dumps(setting, sort_keys=True)
+        if key not in tested:
+            tested[key] = _summary(evaluate(planner.with_options(**setting), cfg.env_id, episodes=test_episodes,
+                                            seed=test_seed, reference=False, progress=progress), layout)
+        res["test"][role] = {"setting": setting, **tested[key]}
+    b, c = res["test"]["baseline"], res["test"]["chosen"]
+    res["test"]["chosen_minus_baseline"] = {k: paired_difference(c[k], b[k]) for k in ("success", "d4rl")}
+    res["seconds"] = time.perf_counter() - t0
+    res["complete"] = True
+    if out is not None:
+        write_json_atomic(out, jsonable(res))
+    return res
+
+
+def record_name(maze: str, budget: str = "default") -> str:
+    return f"temperature-{budget}-{maze}.json"
+
+
+def load(maze: str, budget: str = "default", folder: Optional[Path] = None) -> Optional[dict]:
+    """The committed record of a maze, or None. A record the command did not finish is refused."""
+    path = (Path(folder) if folder is not None else REPO_ROOT / "results") / record_name(maze, budget)
+    if not path.exists():
+        return None
+    res = json.loads(path.read_text())
+    if not res.get("complete"):
+        raise ValueError(f"{path} is a partial run (the command stopped before the test episodes); run it again")
+    return res
+
+
+def validation_table(res) -> dict:
+    """{(alpha, lambda_g): (success %, mean D4RL, subgoal-in-wall %)} of the validation settings."""
+    return {(v["setting"]["hl_noise_scale"], v["setting"].get("lambda_g")):
+            (100 * float(np.mean(v["success"])), float(np.mean(v["d4rl"])), 100 * v["subgoal_in_wall_rate"])
+            for v in res["validation"]}
+
+
+def table(res) -> str:
+    """The validation grid, the two choices and their test scores with the paired difference."""
+    lines = [f"{res['maze']}: {res['val_episodes']} validation episodes (seeds {res['val_seed']}..), "
+             f"{res['test_episodes']} test episodes (seeds {res['test_seed']}..)",
+             f"{'alpha':>6} {'lambda_g':>9} {'success %':>10} {'D4RL':>7} {'subgoal in wall %':>18}"]
+    for (a, lg), (s, d, w) in validation_table(res).items():
+        lines.append(f"{a:6.2f} {lg!s:>9} {s:10.1f} {d:7.1f} {w:18.1f}")
+    for role in ("baseline", "chosen"):
+        t = res["test"][role]
+        lines.append(f"test {role:8s} {t['setting']}: success {100 * np.mean(t['success']):.1f} %, "
+                     f"D4RL {np.mean(t['d4rl']):.1f}, plans with a subgoal in a wall {100 * t['subgoal_in_wall_rate']:.1f} %")
+    diff = res["test"]["chosen_minus_baseline"]
+    lines.append(f"chosen - baseline (paired): success {100 * diff['success']['mean']:+.1f} ± "
+                 f"{100 * diff['success']['se']:.1f} points, D4RL {diff['d4rl']['mean']:+.1f} ± {diff['d4rl']['se']:.1f}")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m chdlite.temperature", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--maze", default="large", choices=["umaze", "medium", "large"])
+    ap.add_argument("--budget", default="default", choices=["default", "full"])
+    ap.add_argument("--val-episodes", type=int, default=100)
+    ap.add_argument("--test-episodes", type=int, default=200)
+    ap.add_argument("--alphas", type=float, nargs="+", default=list(ALPHAS))
+    ap.add_argument("--out", default=None, help="default: results/temperature-<budget>-<maze>.json")
+    ap.add_argument("--progress", action="store_true")
+    args = ap.parse_args(argv)
+    out = Path(args.out) if args.out else REPO_ROOT / "results" / record_name(args.maze, args.budget)
+    res = run(args.maze, val_episodes=args.val_episodes, test_episodes=args.test_episodes, alphas=args.alphas,
+              budget=args.budget, out=out, command="python -m chdlite.temperature " + " ".join(sys.argv[1:] if argv is None else argv),
+              progress=args.progress)
+    print(table(res))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -80,6 +80,15 @@ EFFECTS = (("schedule", "chd[hl]", "bhd"), ("feedback", "chd", "chd[hl]"), ("fee
            ("LL guidance", "chd[lambda_g=0]", "chd[none]"), ("total", "chd", "bhd"), ("total vs flat", "chd", "diffuser"))
 
 
+def chd_grid(ll: str) -> tuple:
+    """CHD's validation grid for the LL ``ll`` of :data:`LLS`: its classifier-free guidance weights
+    times :data:`CHD_GRID` (a weight of 1, no guidance, is left out of the setting)."""
+    if ll not in LLS:
+        raise ValueError(f"unknown LL {ll!r}; choose among {list(LLS)}")
+    weights = [{"ll_guidance_weight": w} if w != 1.0 else {} for w in LLS[ll]["weights"]]
+    return tuple({**w, **g} for w in weights for g in CHD_GRID)
+
+
 def _evaluate(planner, env_id, episodes, seed, progress=False):
     return evaluate(planner, env_id, episodes=episodes, seed=seed, reference=False, progress=progress)
 
@@ -135,8 +144,7 @@ def run_maze(maze: str, *, episodes: int, val_episodes: int, seed: int = 0, val_
         t0 = time.perf_counter()
         base = chdlite.train(dataclasses.replace(cfg, classifier="segment"), progress=progress)
         train_s = time.perf_counter() - t0
-        weights = [{"ll_guidance_weight": w} if w != 1.0 else {} for w in spec["weights"]]
-        grid = tuple({**w, **g} for w in weights for g in CHD_GRID)
+        grid = chd_grid(ll)
         chosen, val = choose(base, grid, env_id, val_episodes, val_seed)
         cfg_w = {"ll_guidance_weight": chosen["ll_guidance_weight"]} if "ll_guidance_weight" in chosen else {}
         out["selection"][f"chd/{ll}"] = {"grid": list(grid), "validation": val, "chosen": chosen,

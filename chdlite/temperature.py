@@ -13,20 +13,23 @@ nothing is retrained: alpha is a sampling field.
 The procedure is the one A2.4 uses for BHD's classifier scale, with alpha as a second axis:
 
 1. validation episodes (seeds ``VAL_SEED``..): every setting of :func:`grid`, alpha in
-   ``alphas`` times lambda_g in ``isolation.BHD_GRID``;
+   ``alphas`` times the isolation table's own grid of the planner (BHD: lambda_g in
+   ``isolation.BHD_GRID``; CHD: ``isolation.chd_grid(ll)``);
 2. *chosen*: the setting with the best mean validation D4RL score (``isolation.choose``);
-   *baseline*: the same rule over the alpha = 1 settings only (the registered BHD's choice);
+   *baseline*: the same rule over the alpha = 1 settings only (the isolation table's choice);
 3. test episodes (seeds ``test_seed``.., the isolation table's, which no choice sees): both,
    paired on the same episodes.
 
     python -m chdlite.temperature --maze large --val-episodes 100 --test-episodes 200
+    python -m chdlite.temperature --maze medium --kind chd --ll hl_x0
 
-writes ``results/temperature-<budget>-<maze>.json``; :func:`load` reads it, :func:`table`
-prints it.
+writes ``results/temperature-<budget>-<maze>.json`` (CHD: ``temperature-chd-<ll>-<budget>-<maze>.json``);
+:func:`load` reads it, :func:`table` prints it.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -39,7 +42,7 @@ import chdlite
 from chdlite import coherence
 from chdlite.envs.maps import get_layout
 from chdlite.evaluation import evaluate
-from chdlite.isolation import BHD_GRID, choose
+from chdlite.isolation import BHD_GRID, LLS, chd_grid, choose
 from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
 from chdlite.recipe import plans_with_subgoal_in_wall
 from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
@@ -58,6 +61,22 @@ def grid(alphas: Sequence[float] = ALPHAS, bhd_grid=BHD_GRID) -> tuple:
     return tuple({"hl_noise_scale": a, **s} for a in alphas for s in bhd_grid)
 
 
+KINDS = ("bhd", "chd")
+
+
+def planner_and_grid(maze: str, kind: str = "bhd", ll: str = "hl_x0", budget: str = "default", progress: bool = False):
+    """(the planner the isolation table scores for ``kind`` on ``maze``, trained if not cached;
+    its own validation grid). BHD: ``bhd-<maze>`` and ``BHD_GRID``; CHD: ``chd-<maze>`` with the
+    LL ``ll`` of ``isolation.LLS`` and the segment classifier, and ``chd_grid(ll)``."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if kind == "bhd":
+        return chdlite.train(chdlite.configs.get(f"bhd-{maze}", budget), progress=progress), BHD_GRID
+    grid_ = chd_grid(ll)                                  # refuses an unknown LL by name
+    cfg = chdlite.configs.get(f"chd-{maze}", budget, **LLS[ll]["model"])
+    return chdlite.train(dataclasses.replace(cfg, classifier="segment"), progress=progress), grid_
+
+
 def _summary(scores, layout) -> dict:
     """Per-episode success and D4RL of one evaluation, its start cells, and the share of its
     plans with an inner subgoal inside a wall (``recipe.plans_with_subgoal_in_wall``)."""
@@ -66,19 +85,20 @@ def _summary(scores, layout) -> dict:
 
 
 def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL_SEED, test_seed: int = 0,
-        alphas: Sequence[float] = ALPHAS, budget: str = "default", out: Optional[Path] = None,
-        command: str = "", progress: bool = False) -> dict:
-    """Steps 1-3 of the module docstring for the registered ``bhd-<maze>`` (trained if it is not
-    in the cache). The record keeps every validation setting's per-episode scores and both
-    test evaluations, with the paired differences chosen - baseline."""
+        alphas: Sequence[float] = ALPHAS, kind: str = "bhd", ll: str = "hl_x0", budget: str = "default",
+        out: Optional[Path] = None, command: str = "", progress: bool = False) -> dict:
+    """Steps 1-3 of the module docstring for the isolation table's ``kind`` planner on ``maze``
+    (:func:`planner_and_grid`). The record keeps every validation setting's per-episode scores
+    and both test evaluations, with the paired differences chosen - baseline."""
     check_seed_split(test_seed, test_episodes, val_seed, val_episodes)
-    settings = grid(alphas)
-    cfg = chdlite.configs.get(f"bhd-{maze}", budget)
+    planner, base_grid = planner_and_grid(maze, kind, ll, budget, progress)
+    settings = grid(alphas, base_grid)
+    cfg = planner.cfg
     layout = get_layout(maze)
-    planner = chdlite.train(cfg, progress=progress)
     t0 = time.perf_counter()
     commit, dirty = git_state()
-    res = {"maze": maze, "budget": budget, "config": cfg.name, "commit": commit, "dirty": dirty,
+    res = {"maze": maze, "budget": budget, "kind": kind, "ll": ll if kind == "chd" else None,
+           "config": cfg.name, "commit": commit, "dirty": dirty,
            "machine": machine_info(), "command": command, "alphas": [float(a) for a in alphas],
            "grid": list(settings), "val_seed": val_seed, "val_episodes": val_episodes,
            "test_seed": test_seed, "test_episodes": test_episodes, "validation": [], "test": {}}
@@ -113,13 +133,17 @@ def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL
     return res
 
 
-def record_name(maze: str, budget: str = "default") -> str:
-    return f"temperature-{budget}-{maze}.json"
+def record_name(maze: str, budget: str = "default", kind: str = "bhd", ll: str = "hl_x0") -> str:
+    """``temperature-<budget>-<maze>.json`` for BHD, ``temperature-chd-<ll>-<budget>-<maze>.json`` for CHD."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    return f"temperature-{budget}-{maze}.json" if kind == "bhd" else f"temperature-chd-{ll}-{budget}-{maze}.json"
 
 
-def load(maze: str, budget: str = "default", folder: Optional[Path] = None) -> Optional[dict]:
+def load(maze: str, budget: str = "default", folder: Optional[Path] = None, kind: str = "bhd",
+         ll: str = "hl_x0") -> Optional[dict]:
     """The committed record of a maze, or None. A record the command did not finish is refused."""
-    path = (Path(folder) if folder is not None else REPO_ROOT / "results") / record_name(maze, budget)
+    path = (Path(folder) if folder is not None else REPO_ROOT / "results") / record_name(maze, budget, kind, ll)
     if not path.exists():
         return None
     res = json.loads(path.read_text())
@@ -129,19 +153,21 @@ def load(maze: str, budget: str = "default", folder: Optional[Path] = None) -> O
 
 
 def validation_table(res) -> dict:
-    """{(alpha, lambda_g): (success %, mean D4RL, subgoal-in-wall %)} of the validation settings."""
-    return {(v["setting"]["hl_noise_scale"], v["setting"].get("lambda_g")):
+    """{(alpha, the rest of the setting as sorted (field, value) pairs): (success %, mean D4RL,
+    subgoal-in-wall %)} of the validation settings; BHD's rest is ``(("lambda_g", x),)``."""
+    return {(v["setting"]["hl_noise_scale"],
+             tuple(sorted((k, x) for k, x in v["setting"].items() if k != "hl_noise_scale"))):
             (100 * float(np.mean(v["success"])), float(np.mean(v["d4rl"])), 100 * v["subgoal_in_wall_rate"])
             for v in res["validation"]}
 
 
 def table(res) -> str:
     """The validation grid, the two choices and their test scores with the paired difference."""
-    lines = [f"{res['maze']}: {res['val_episodes']} validation episodes (seeds {res['val_seed']}..), "
-             f"{res['test_episodes']} test episodes (seeds {res['test_seed']}..)",
-             f"{'alpha':>6} {'lambda_g':>9} {'success %':>10} {'D4RL':>7} {'subgoal in wall %':>18}"]
-    for (a, lg), (s, d, w) in validation_table(res).items():
-        lines.append(f"{a:6.2f} {lg!s:>9} {s:10.1f} {d:7.1f} {w:18.1f}")
+    lines = [f"{res['config']} on {res['maze']}: {res['val_episodes']} validation episodes (seeds "
+             f"{res['val_seed']}..), {res['test_episodes']} test episodes (seeds {res['test_seed']}..)",
+             f"{'alpha':>6} {'success %':>10} {'D4RL':>7} {'subgoal in wall %':>18}  setting"]
+    for (a, rest), (s, d, w) in validation_table(res).items():
+        lines.append(f"{a:6.2f} {s:10.1f} {d:7.1f} {w:18.1f}  {dict(rest) or 'the config defaults'}")
     for role in ("baseline", "chosen"):
         t = res["test"][role]
         lines.append(f"test {role:8s} {t['setting']}: success {100 * np.mean(t['success']):.1f} %, "
@@ -159,12 +185,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--val-episodes", type=int, default=100)
     ap.add_argument("--test-episodes", type=int, default=200)
     ap.add_argument("--alphas", type=float, nargs="+", default=list(ALPHAS))
-    ap.add_argument("--out", default=None, help="default: results/temperature-<budget>-<maze>.json")
+    ap.add_argument("--kind", default="bhd", choices=KINDS)
+    ap.add_argument("--ll", default="hl_x0", choices=sorted(LLS), help="CHD's LL (isolation.LLS)")
+    ap.add_argument("--out", default=None, help="default: results/" + record_name("<maze>", "<budget>"))
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
-    out = Path(args.out) if args.out else REPO_ROOT / "results" / record_name(args.maze, args.budget)
+    out = Path(args.out) if args.out else REPO_ROOT / "results" / record_name(args.maze, args.budget,
+                                                                                 args.kind, args.ll)
     res = run(args.maze, val_episodes=args.val_episodes, test_episodes=args.test_episodes, alphas=args.alphas,
-              budget=args.budget, out=out, command="python -m chdlite.temperature " + " ".join(sys.argv[1:] if argv is None else argv),
+              kind=args.kind, ll=args.ll, budget=args.budget, out=out, command="python -m chdlite.temperature " + " ".join(sys.argv[1:] if argv is None else argv),
               progress=args.progress)
     print(table(res))
     print(f"wrote {out}")

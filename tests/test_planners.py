@@ -127,3 +127,19 @@ def test_hl_noise_scale_scales_only_the_hl_draws_and_zero_makes_the_subgoals_see
         temperature.grid((0.5, 0.25))
     with pytest.raises(ValueError, match="distinct"):
         temperature.grid((1.0, 1.0))
+    with pytest.raises(ValueError, match="kind must be"):
+        temperature.planner_and_grid("umaze", kind="jdm")
+    with pytest.raises(ValueError, match="kind must be"):
+        temperature.record_name("umaze", kind="jdm")
+    assert temperature.record_name("large") == "temperature-default-large.json"
+    assert temperature.record_name("medium", kind="chd", ll="hl_x0") == "temperature-chd-hl_x0-default-medium.json"
+
+
+def test_chd_grid_is_the_isolation_tables_weights_times_its_guidance_grid():
+    from chdlite import isolation
+    assert isolation.chd_grid("hl_x0") == isolation.CHD_GRID               # weight 1: no extra field
+    faithful = isolation.chd_grid("faithful")
+    assert len(faithful) == len(isolation.LLS["faithful"]["weights"]) * len(isolation.CHD_GRID)
+    assert faithful[0] == {"ll_guidance_weight": isolation.LLS["faithful"]["weights"][0], **isolation.CHD_GRID[0]}
+    with pytest.raises(ValueError, match="unknown LL"):
+        isolation.chd_grid("inpaint")

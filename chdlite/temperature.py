@@ -86,19 +86,26 @@ def _summary(scores, layout) -> dict:
 
 def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL_SEED, test_seed: int = 0,
         alphas: Sequence[float] = ALPHAS, kind: str = "bhd", ll: str = "hl_x0", budget: str = "default",
-        out: Optional[Path] = None, command: str = "", progress: bool = False) -> dict:
+        fixed: Optional[dict] = None, out: Optional[Path] = None, command: str = "",
+        progress: bool = False) -> dict:
     """Steps 1-3 of the module docstring for the isolation table's ``kind`` planner on ``maze``
-    (:func:`planner_and_grid`). The record keeps every validation setting's per-episode scores
-    and both test evaluations, with the paired differences chosen - baseline."""
+    (:func:`planner_and_grid`). ``fixed``: sampling fields set for every setting, recorded (e.g.
+    ``{"parallel": "serial"}`` keeps CHD's rounds on one core: the same plans up to float
+    rounding). The record keeps every validation setting's per-episode scores and both test
+    evaluations, with the paired differences chosen - baseline."""
     check_seed_split(test_seed, test_episodes, val_seed, val_episodes)
+    fixed = dict(fixed or {})
+    if "hl_noise_scale" in fixed:
+        raise ValueError("hl_noise_scale is the grid's axis; give it in alphas, not in fixed")
     planner, base_grid = planner_and_grid(maze, kind, ll, budget, progress)
+    planner = planner.with_options(**fixed)            # refuses a field that is not a sampling field
     settings = grid(alphas, base_grid)
     cfg = planner.cfg
     layout = get_layout(maze)
     t0 = time.perf_counter()
     commit, dirty = git_state()
     res = {"maze": maze, "budget": budget, "kind": kind, "ll": ll if kind == "chd" else None,
-           "config": cfg.name, "commit": commit, "dirty": dirty,
+           "config": cfg.name, "fixed": fixed, "commit": commit, "dirty": dirty,
            "machine": machine_info(), "command": command, "alphas": [float(a) for a in alphas],
            "grid": list(settings), "val_seed": val_seed, "val_episodes": val_episodes,
            "test_seed": test_seed, "test_episodes": test_episodes, "validation": [], "test": {}}
@@ -187,13 +194,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--alphas", type=float, nargs="+", default=list(ALPHAS))
     ap.add_argument("--kind", default="bhd", choices=KINDS)
     ap.add_argument("--ll", default="hl_x0", choices=sorted(LLS), help="CHD's LL (isolation.LLS)")
+    ap.add_argument("--serial", action="store_true", help="CHD's rounds on one core (parallel='serial')")
     ap.add_argument("--out", default=None, help="default: results/" + record_name("<maze>", "<budget>"))
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else REPO_ROOT / "results" / record_name(args.maze, args.budget,
                                                                                  args.kind, args.ll)
     res = run(args.maze, val_episodes=args.val_episodes, test_episodes=args.test_episodes, alphas=args.alphas,
-              kind=args.kind, ll=args.ll, budget=args.budget, out=out, command="python -m chdlite.temperature " + " ".join(sys.argv[1:] if argv is None else argv),
+              kind=args.kind, ll=args.ll, budget=args.budget, fixed={"parallel": "serial"} if args.serial else None, out=out, command="python -m chdlite.temperature " + " ".join(sys.argv[1:] if argv is None else argv),
               progress=args.progress)
     print(table(res))
     print(f"wrote {out}")

@@ -131,6 +131,8 @@ def test_hl_noise_scale_scales_only_the_hl_draws_and_zero_makes_the_subgoals_see
         temperature.planner_and_grid("umaze", kind="jdm")
     with pytest.raises(ValueError, match="kind must be"):
         temperature.record_name("umaze", kind="jdm")
+    with pytest.raises(ValueError, match="the grid's axis"):
+        temperature.run("umaze", val_episodes=1, test_episodes=1, fixed={"hl_noise_scale": 0.5})
     assert temperature.record_name("large") == "temperature-default-large.json"
     assert temperature.record_name("medium", kind="chd", ll="hl_x0") == "temperature-chd-hl_x0-default-medium.json"
 

@@ -46,6 +46,7 @@ from chdlite.isolation import BHD_GRID, LLS, chd_grid, choose
 from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
 from chdlite.recipe import plans_with_subgoal_in_wall
 from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
+from chdlite.workers import eval_processes
 
 ALPHAS = (1.0, 0.75, 0.5, 0.25, 0.0)     # 1: the paper's DDPM; 0.5: Decision Diffuser's
 
@@ -105,7 +106,7 @@ def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL
     t0 = time.perf_counter()
     commit, dirty = git_state()
     res = {"maze": maze, "budget": budget, "kind": kind, "ll": ll if kind == "chd" else None,
-           "config": cfg.name, "fixed": fixed, "commit": commit, "dirty": dirty,
+           "config": cfg.name, "fixed": fixed, "commit": commit, "dirty": dirty, "eval_processes": eval_processes(),
            "machine": machine_info(), "command": command, "alphas": [float(a) for a in alphas],
            "grid": list(settings), "val_seed": val_seed, "val_episodes": val_episodes,
            "test_seed": test_seed, "test_episodes": test_episodes, "validation": [], "test": {}}

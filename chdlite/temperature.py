@@ -51,15 +51,15 @@ from chdlite.workers import eval_processes
 ALPHAS = (1.0, 0.75, 0.5, 0.25, 0.0)     # 1: the paper's DDPM; 0.5: Decision Diffuser's
 
 
-def grid(alphas: Sequence[float] = ALPHAS, bhd_grid=BHD_GRID) -> tuple:
-    """Every (alpha, BHD setting) as one sampling override: ``{"hl_noise_scale": a, **s}``,
+def grid(alphas: Sequence[float] = ALPHAS, base_grid=BHD_GRID) -> tuple:
+    """Every (alpha, setting of the planner's own grid) as one sampling override: ``{"hl_noise_scale": a, **s}``,
     alpha-major, so a tie in :func:`~chdlite.isolation.choose` goes to the warmer (earlier) alpha."""
     alphas = [float(a) for a in alphas]
     if not alphas or 1.0 not in alphas:
         raise ValueError(f"alphas must include 1.0 (the baseline's setting), got {alphas}")
     if len(set(alphas)) != len(alphas):
         raise ValueError(f"alphas must be distinct, got {alphas}")
-    return tuple({"hl_noise_scale": a, **s} for a in alphas for s in bhd_grid)
+    return tuple({"hl_noise_scale": a, **s} for a in alphas for s in base_grid)
 
 
 KINDS = ("bhd", "chd")

@@ -28,6 +28,8 @@ def _other_value(cfg, name):
                "hl_lr_schedule": "cosine" if v == "constant" else "constant"}
     if name == "data":
         return dataclasses.replace(v, seed=v.seed + 1)
+    if name == "hl_noise_scale":                      # alpha lives in [0, 1]
+        return 0.5 if v != 0.5 else 1.0
     if name == "hl_ema_decay":                        # None means "the shared value"
         return 0.999 if v is None else None
     if name in ("hl_lr", "hl_train_steps"):           # None means "the shared value"

@@ -24,7 +24,8 @@ The procedure is the one A2.4 uses for BHD's classifier scale, with alpha as a s
     python -m chdlite.temperature --maze medium --kind chd --ll hl_x0
 
 writes ``results/temperature-<budget>-<maze>.json`` (CHD: ``temperature-chd-<ll>-<budget>-<maze>.json``);
-:func:`load` reads it, :func:`table` prints it.
+:func:`load` reads it, :func:`table` prints it, :func:`versus` pairs two planners' records (CHD's
+against BHD's, Appendix A2.16) on their common test episodes.
 """
 from __future__ import annotations
 
@@ -139,6 +140,27 @@ def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL
     if out is not None:
         write_json_atomic(out, jsonable(res))
     return res
+
+
+def versus(a: dict, b: dict) -> dict:
+    """Paired differences a - b between two records' test evaluations on the same episodes
+    (e.g. CHD's record against BHD's): ``{"chosen": {...}, "baseline": {...}}``, each with the
+    success and D4RL differences (``records.paired_difference``), the repaired and broken
+    episode counts (b failed and a reached the goal, and the other way round) and both settings.
+    Records that did not score the same start cells are refused."""
+    if (a["maze"], a["test_seed"], a["test_episodes"]) != (b["maze"], b["test_seed"], b["test_episodes"]):
+        raise ValueError(f"the two records scored different test episodes: {a['maze']} seeds {a['test_seed']}.. "
+                         f"x{a['test_episodes']} against {b['maze']} seeds {b['test_seed']}.. x{b['test_episodes']}")
+    out = {}
+    for role in ("chosen", "baseline"):
+        ta, tb = a["test"][role], b["test"][role]
+        if ta["start_cells"] != tb["start_cells"]:
+            raise ValueError(f"the {role} evaluations started from different cells: not the same episodes")
+        sa, sb = np.asarray(ta["success"], bool), np.asarray(tb["success"], bool)
+        out[role] = {"settings": (ta["setting"], tb["setting"]),
+                     **{k: paired_difference(ta[k], tb[k]) for k in ("success", "d4rl")},
+                     "repaired": int(np.sum(sa & ~sb)), "broken": int(np.sum(~sa & sb))}
+    return out
 
 
 def record_name(maze: str, budget: str = "default", kind: str = "bhd", ll: str = "hl_x0") -> str:

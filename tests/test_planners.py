@@ -137,6 +137,26 @@ def test_hl_noise_scale_scales_only_the_hl_draws_and_zero_makes_the_subgoals_see
     assert temperature.record_name("medium", kind="chd", ll="hl_x0") == "temperature-chd-hl_x0-default-medium.json"
 
 
+def test_temperature_versus_pairs_two_records_on_the_same_episodes():
+    from chdlite import temperature
+
+    def rec(success, d4rl, cells=((0, 0), (1, 1), (2, 2), (3, 3))):
+        ev = {"setting": {"hl_noise_scale": 0.5}, "success": success, "d4rl": d4rl, "start_cells": [list(c) for c in cells]}
+        return {"maze": "medium", "test_seed": 0, "test_episodes": 4, "test": {"chosen": ev, "baseline": ev}}
+
+    a = rec([True, True, False, True], [100.0, 90.0, 0.0, 80.0])
+    b = rec([True, False, True, False], [90.0, 0.0, 70.0, 0.0])
+    v = temperature.versus(a, b)
+    for role in ("chosen", "baseline"):
+        assert v[role]["repaired"] == 2 and v[role]["broken"] == 1     # episodes 1 and 3; episode 2
+        assert v[role]["success"]["mean"] == pytest.approx(0.25) and v[role]["success"]["n"] == 4
+        assert v[role]["d4rl"]["mean"] == pytest.approx((10 + 90 - 70 + 80) / 4)
+    with pytest.raises(ValueError, match="different cells"):
+        temperature.versus(a, rec(b["test"]["chosen"]["success"], [0.0] * 4, cells=((0, 0), (1, 1), (2, 2), (4, 4))))
+    with pytest.raises(ValueError, match="different test episodes"):
+        temperature.versus(a, {**b, "test_seed": 7})
+
+
 def test_chd_grid_is_the_isolation_tables_weights_times_its_guidance_grid():
     from chdlite import isolation
     assert isolation.chd_grid("hl_x0") == isolation.CHD_GRID               # weight 1: no extra field

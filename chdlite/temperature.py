@@ -1,4 +1,4 @@
-"""BHD with a colder HL: the subgoal chain's noise scaled by alpha (Appendix A2.15).
+"""BHD or CHD with a colder HL: the subgoal chain's noise scaled by alpha (Appendices A2.15, A2.16).
 
 Decision Diffuser's public code (Ajay et al., 2023) draws every Gaussian of its reverse process,
 the first x_T included, at half the standard deviation: alpha = 0.5, "low-temperature sampling",

@@ -142,6 +142,15 @@ def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL
     return res
 
 
+def repaired_broken(after, before) -> tuple:
+    """(episodes ``before`` failed and ``after`` reached the goal, the other way round): the two
+    per-episode success lists of one set of episodes."""
+    after, before = np.asarray(after, bool), np.asarray(before, bool)
+    if after.shape != before.shape:
+        raise ValueError(f"paired successes need equal lengths, got {after.shape} and {before.shape}")
+    return int(np.sum(after & ~before)), int(np.sum(~after & before))
+
+
 def versus(a: dict, b: dict) -> dict:
     """Paired differences a - b between two records' test evaluations on the same episodes
     (e.g. CHD's record against BHD's): ``{"chosen": {...}, "baseline": {...}}``, each with the
@@ -156,10 +165,10 @@ def versus(a: dict, b: dict) -> dict:
         ta, tb = a["test"][role], b["test"][role]
         if ta["start_cells"] != tb["start_cells"]:
             raise ValueError(f"the {role} evaluations started from different cells: not the same episodes")
-        sa, sb = np.asarray(ta["success"], bool), np.asarray(tb["success"], bool)
+        repaired, broken = repaired_broken(ta["success"], tb["success"])
         out[role] = {"settings": (ta["setting"], tb["setting"]),
                      **{k: paired_difference(ta[k], tb[k]) for k in ("success", "d4rl")},
-                     "repaired": int(np.sum(sa & ~sb)), "broken": int(np.sum(~sa & sb))}
+                     "repaired": repaired, "broken": broken}
     return out
 
 

@@ -151,6 +151,9 @@ def test_temperature_versus_pairs_two_records_on_the_same_episodes():
         assert v[role]["repaired"] == 2 and v[role]["broken"] == 1     # episodes 1 and 3; episode 2
         assert v[role]["success"]["mean"] == pytest.approx(0.25) and v[role]["success"]["n"] == 4
         assert v[role]["d4rl"]["mean"] == pytest.approx((10 + 90 - 70 + 80) / 4)
+    assert temperature.repaired_broken([True, False, True], [False, False, True]) == (1, 0)
+    with pytest.raises(ValueError, match="equal lengths"):
+        temperature.repaired_broken([True], [True, False])
     with pytest.raises(ValueError, match="different cells"):
         temperature.versus(a, rec(b["test"]["chosen"]["success"], [0.0] * 4, cells=((0, 0), (1, 1), (2, 2), (4, 4))))
     with pytest.raises(ValueError, match="different test episodes"):

@@ -55,6 +55,10 @@ LAB_OVERRIDES = {
 NBMAKE_FOLDERS = ("book", "exercises")
 OPTIONAL_NBMAKE_FOLDERS = ("exercises",)  # may be missing or empty for now
 NBMAKE_TIMEOUT_S = 900  # per cell
+# Notebooks and unit tests run on this many pytest-xdist workers (CHDLITE_TEST_WORKERS overrides;
+# 1 runs them one after the other, without xdist). Most cells use one core: a chapter's models
+# train one torch thread each, its plans use one thread, so two workers keep two cores busy.
+WORKERS_ENV = "CHDLITE_TEST_WORKERS"
 
 
 class SetupError(RuntimeError):
@@ -298,10 +302,35 @@ def cmd_lab(args):
     return subprocess.call(cmd, cwd=cwd, env=venv_env(venv))
 
 
+def test_workers():
+    """pytest-xdist workers for `run.py test`: $CHDLITE_TEST_WORKERS, else min(2, cores)."""
+    raw = os.environ.get(WORKERS_ENV)
+    if raw is None:
+        return max(1, min(2, os.cpu_count() or 1))
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1 or str(n) != raw.strip():
+        raise SetupError("%s must be a positive integer, got %r" % (WORKERS_ENV, raw))
+    return n
+
+
+def worker_args(n):
+    """pytest arguments for n workers: none for one; else xdist's `-n N --dist load`, which hands
+    the next notebook to whichever worker is free (two that need one uncached model do not both
+    train it: chdlite's cache lets the second wait for the first one's checkpoint)."""
+    return [] if n == 1 else ["-n", str(n), "--dist", "load"]
+
+
 def cmd_test(args):
     venv = setup()
     py = venv_python(venv)
     failures = []
+    workers = test_workers()
+    # OpenMP threads that wait by spinning take a core from the other worker's process
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    say("%d pytest worker%s (%s)" % (workers, "" if workers == 1 else "s", WORKERS_ENV))
 
     step("1/2 notebooks: pytest --nbmake %s" % " ".join(f + "/" for f in NBMAKE_FOLDERS))
     # A missing or empty optional folder is left out with a note (given to pytest, it would
@@ -316,7 +345,7 @@ def cmd_test(args):
         else:
             folders.append(name + "/")
     rc = run_cmd([py, "-m", "pytest", "--nbmake", "--nbmake-timeout=%d" % NBMAKE_TIMEOUT_S]
-                 + folders + ["--durations=0", "-v"] + list(args), venv)
+                 + worker_args(workers) + folders + ["--durations=0", "-v"] + list(args), venv)
     if rc == 5:
         say("pytest collected no notebook in %s: that is a failure (book/ must have chapters)"
             % " ".join(folders))
@@ -324,7 +353,7 @@ def cmd_test(args):
         failures.append("notebooks (pytest exit code %d)" % rc)
 
     step("2/2 unit tests: pytest tests/")
-    rc = run_cmd([py, "-m", "pytest", "tests/", "--durations=10"] + list(args), venv)
+    rc = run_cmd([py, "-m", "pytest", "tests/"] + worker_args(workers) + ["--durations=10"] + list(args), venv)
     if rc == 5:
         say("pytest collected no test in tests/: that is a failure")
     if rc != 0:

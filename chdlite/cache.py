@@ -6,6 +6,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -86,6 +87,56 @@ def config_hash(obj) -> str:
 # the process's umask, read once at import (reading it means setting it, which is not thread-safe)
 _UMASK = os.umask(0)
 os.umask(_UMASK)
+
+
+@contextmanager
+def locked(path):
+    """Hold an exclusive lock tied to ``path`` for the block, waiting while another process holds it.
+
+    The lock is ``<path without suffix>.lock`` beside it (created if missing, never deleted: a
+    file removed while a process waits on it would let a third take a lock of its own). Two
+    kernels that need the same uncached model (two chapters open side by side, or notebooks run
+    in parallel) then train it once: the second waits, and finds the first one's checkpoint.
+    POSIX ``flock`` or Windows ``msvcrt.locking``; where neither exists the block runs unlocked,
+    which costs duplicated work and nothing else (every cache write is atomic, see
+    :func:`atomic_write`)."""
+    lock_path = Path(path).with_suffix(".lock")
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a+b") as f:
+        try:
+            import fcntl
+        except ImportError:
+            fcntl = None
+        if fcntl is not None:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                # a silent wait of minutes in a notebook looks like a hang: say what it waits for
+                sys.stderr.write(f"waiting for another process that holds {lock_path}\n")
+                sys.stderr.flush()
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+            return
+        try:
+            import msvcrt
+        except ImportError:
+            yield
+            return
+        f.seek(0)
+        while True:                  # LK_LOCK gives up after ten one-second tries; keep trying
+            try:
+                msvcrt.locking(f.fileno(), msvcrt.LK_LOCK, 1)
+                break
+            except OSError:
+                continue
+        try:
+            yield
+        finally:
+            f.seek(0)
+            msvcrt.locking(f.fileno(), msvcrt.LK_UNLCK, 1)
 
 
 @contextmanager

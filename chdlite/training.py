@@ -29,7 +29,7 @@ from torch import nn
 from tqdm import tqdm
 
 from chdlite import resume
-from chdlite.cache import cache_dir, config_hash
+from chdlite.cache import cache_dir, config_hash, locked
 
 CHECKPOINT_FORMAT = "chdlite-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -348,11 +348,20 @@ def cached(kind: str, config, train: Callable[[], dict], retrain: bool = False) 
 
     ``train`` returns the keyword arguments of :func:`save_checkpoint` other than path, kind and
     config (modules, ema, extra, snapshots). Returns the loaded checkpoint payload either way, so
-    both paths give the same object.
+    both paths give the same object. Training holds the entry's lock (:func:`chdlite.cache.locked`):
+    a second process asking for the same config meanwhile waits and then loads this checkpoint.
     """
     path = checkpoint_path(kind, config)
     if path.exists() and not retrain:
         return load_checkpoint(path, kind=kind, config=config) | {"path": str(path), "from_cache": True}
+    # another process training the same config holds the lock: wait, then load what it saved
+    with locked(path):
+        if path.exists() and not retrain:
+            return load_checkpoint(path, kind=kind, config=config) | {"path": str(path), "from_cache": True}
+        return _train_and_save(path, kind, config, train, retrain)
+
+
+def _train_and_save(path: Path, kind: str, config, train: Callable[[], dict], retrain: bool) -> dict:
     state = resume.resume_path(path)
     if retrain:
         state.unlink(missing_ok=True)             # retrain means from the first step

@@ -275,3 +275,21 @@ def test_lab_serves_the_repository_root_so_book_and_exercises_are_both_reachable
     assert "--LabApp.default_url=/lab/tree/book" in cmd and "--no-browser" in cmd
     mine, _ = run_py.lab_command("/venv", ["--LabApp.default_url=/lab/tree/exercises"])
     assert "--LabApp.default_url=/lab/tree/book" not in mine
+
+
+def test_run_py_test_workers_default_to_two_and_refuse_a_bad_count(monkeypatch):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("run_py", REPO / "run.py")
+    run_py = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_py)
+    monkeypatch.delenv(run_py.WORKERS_ENV, raising=False)
+    monkeypatch.setattr(run_py.os, "cpu_count", lambda: 8)
+    assert run_py.test_workers() == 2
+    monkeypatch.setattr(run_py.os, "cpu_count", lambda: 1)
+    assert run_py.test_workers() == 1 and run_py.worker_args(1) == []
+    monkeypatch.setenv(run_py.WORKERS_ENV, "3")
+    assert run_py.test_workers() == 3 and run_py.worker_args(3) == ["-n", "3", "--dist", "load"]
+    for bad in ("0", "-1", "two", "2.5", ""):
+        monkeypatch.setenv(run_py.WORKERS_ENV, bad)
+        with pytest.raises(run_py.SetupError, match="CHDLITE_TEST_WORKERS"):
+            run_py.test_workers()

@@ -143,6 +143,36 @@ def test_cache_trains_once_then_loads(tmp_path, monkeypatch):
     assert len(calls) == 2
 
 
+def test_a_second_caller_waits_for_the_first_ones_training_and_loads_it(tmp_path, monkeypatch, capsys):
+    """Two kernels needing one uncached model: the second waits on the cache's lock, and then
+    finds the first one's checkpoint instead of training it again (flock locks conflict between
+    two opens of the lock file, so two threads stand in for two processes)."""
+    import threading
+    import time
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    inside, calls, results = threading.Event(), [], {}
+
+    def slow_train():
+        calls.append("first")
+        inside.set()
+        time.sleep(1.0)                 # the second caller arrives while this one trains
+        res = _toy_fit(ToyConfig())
+        return dict(modules=res.modules, ema=res.ema, extra={})
+
+    def second_train():
+        calls.append("second")
+        return slow_train()
+
+    first = threading.Thread(target=lambda: results.setdefault("first", cached("toy", ToyConfig(), slow_train)))
+    first.start()
+    assert inside.wait(30)
+    results["second"] = cached("toy", ToyConfig(), second_train)
+    first.join(60)
+    assert calls == ["first"]
+    assert not results["first"]["from_cache"] and results["second"]["from_cache"]
+    assert "waiting for another process" in capsys.readouterr().err
+
+
 def test_atomic_write_gives_a_new_file_the_mode_of_a_plain_open_and_keeps_an_old_files(tmp_path):
     import os
     import stat

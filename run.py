@@ -3,8 +3,9 @@
 
     python3 run.py setup          create/refresh the virtual environment only
     python3 run.py lab [ARGS]     ... then start JupyterLab at the repository root, on book/ (ARGS go to `jupyter lab`)
-    python3 run.py test [ARGS]    ... then run every notebook (nbmake) and the unit tests
-                                  (ARGS go to both pytest runs)
+    python3 run.py test [ARGS]    ... then run every notebook (nbmake) and the unit tests, each
+                                  on $CHDLITE_TEST_WORKERS pytest-xdist workers (default min(2, cores);
+                                  1 runs them one after the other) (ARGS go to both pytest runs)
 
 The environment lives in .venv/ at the repository root (CHDLITE_VENV=/path moves it). It is
 created once and reused; it is recreated only when it is broken. Packages are (re)installed
@@ -56,8 +57,8 @@ NBMAKE_FOLDERS = ("book", "exercises")
 OPTIONAL_NBMAKE_FOLDERS = ("exercises",)  # may be missing or empty for now
 NBMAKE_TIMEOUT_S = 900  # per cell
 # Notebooks and unit tests run on this many pytest-xdist workers (CHDLITE_TEST_WORKERS overrides;
-# 1 runs them one after the other, without xdist). Most cells use one core: a chapter's models
-# train one torch thread each, its plans use one thread, so two workers keep two cores busy.
+# 1 runs them one after the other, without xdist). One chapter at a time leaves a core idle for
+# much of its run (plans use one torch thread; of two models trained side by side one ends first).
 WORKERS_ENV = "CHDLITE_TEST_WORKERS"
 
 

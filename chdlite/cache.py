@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import math
@@ -97,46 +98,55 @@ def locked(path):
     file removed while a process waits on it would let a third take a lock of its own). Two
     kernels that need the same uncached model (two chapters open side by side, or notebooks run
     in parallel) then train it once: the second waits, and finds the first one's checkpoint.
-    POSIX ``flock`` or Windows ``msvcrt.locking``; where neither exists the block runs unlocked,
-    which costs duplicated work and nothing else (every cache write is atomic, see
-    :func:`atomic_write`)."""
+    POSIX ``flock`` or Windows ``msvcrt.locking``; where neither exists, or the file system
+    refuses locks, the block runs unlocked, which costs duplicated work and nothing else (every
+    cache write is atomic, see :func:`atomic_write`)."""
     lock_path = Path(path).with_suffix(".lock")
     lock_path.parent.mkdir(parents=True, exist_ok=True)
     with open(lock_path, "a+b") as f:
-        try:
-            import fcntl
-        except ImportError:
-            fcntl = None
-        if fcntl is not None:
-            try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                # a silent wait of minutes in a notebook looks like a hang: say what it waits for
-                sys.stderr.write(f"waiting for another process that holds {lock_path}\n")
-                sys.stderr.flush()
-                fcntl.flock(f.fileno(), fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
-            return
-        try:
-            import msvcrt
-        except ImportError:
-            yield
-            return
-        f.seek(0)
-        while True:                  # LK_LOCK gives up after ten one-second tries; keep trying
-            try:
-                msvcrt.locking(f.fileno(), msvcrt.LK_LOCK, 1)
-                break
-            except OSError:
-                continue
+        unlock = _acquire(f, lock_path)
         try:
             yield
         finally:
-            f.seek(0)
-            msvcrt.locking(f.fileno(), msvcrt.LK_UNLCK, 1)
+            if unlock is not None:
+                unlock()
+
+
+def _acquire(f, lock_path: Path):
+    """Lock the open file ``f`` exclusively (waiting for it); the function that unlocks it, or
+    None where no lock could be taken."""
+    try:
+        import fcntl
+    except ImportError:
+        fcntl = None
+    if fcntl is not None:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            # a silent wait of minutes in a notebook looks like a hang: say what it waits for
+            sys.stderr.write(f"waiting for another process that holds {lock_path}\n")
+            sys.stderr.flush()
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        except OSError:                     # a file system without locks (some network mounts)
+            return None
+        return lambda: fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    try:
+        import msvcrt
+    except ImportError:
+        return None
+    f.seek(0)
+    while True:
+        try:
+            msvcrt.locking(f.fileno(), msvcrt.LK_LOCK, 1)
+            break
+        except OSError as e:                # LK_LOCK gives up after ten one-second tries: try again
+            if e.errno not in (errno.EDEADLOCK, errno.EACCES):
+                return None
+
+    def unlock():
+        f.seek(0)
+        msvcrt.locking(f.fileno(), msvcrt.LK_UNLCK, 1)
+    return unlock
 
 
 @contextmanager

@@ -173,6 +173,21 @@ def test_a_second_caller_waits_for_the_first_ones_training_and_loads_it(tmp_path
     assert "waiting for another process" in capsys.readouterr().err
 
 
+def test_a_file_system_that_refuses_locks_runs_the_block_unlocked(tmp_path, monkeypatch):
+    import errno
+    import fcntl
+    from chdlite.cache import locked
+
+    def refuse(fd, op):
+        raise OSError(errno.ENOLCK, "no locks available")
+
+    monkeypatch.setattr(fcntl, "flock", refuse)
+    ran = []
+    with locked(tmp_path / "models" / "toy-abc.pt"):
+        ran.append(1)
+    assert ran == [1] and (tmp_path / "models" / "toy-abc.lock").exists()
+
+
 def test_atomic_write_gives_a_new_file_the_mode_of_a_plain_open_and_keeps_an_old_files(tmp_path):
     import os
     import stat

@@ -264,11 +264,17 @@ def test_readme_equation_table_points_at_code_that_exists():
     assert not missing, f"the README's equation table names code that does not exist: {missing}"
 
 
-def test_lab_serves_the_repository_root_so_book_and_exercises_are_both_reachable():
+def load_run_py():
+    """run.py as a module (it is a script, not part of the package)."""
     import importlib.util
     spec = importlib.util.spec_from_file_location("run_py", REPO / "run.py")
     run_py = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(run_py)
+    return run_py
+
+
+def test_lab_serves_the_repository_root_so_book_and_exercises_are_both_reachable():
+    run_py = load_run_py()
     cmd, cwd = run_py.lab_command("/venv", ["--no-browser"])
     assert Path(cwd).resolve() == REPO.resolve()
     assert (Path(cwd) / "book").is_dir() and (Path(cwd) / "exercises").is_dir()
@@ -278,10 +284,7 @@ def test_lab_serves_the_repository_root_so_book_and_exercises_are_both_reachable
 
 
 def test_run_py_test_workers_default_to_two_and_refuse_a_bad_count(monkeypatch):
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("run_py", REPO / "run.py")
-    run_py = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_py)
+    run_py = load_run_py()
     monkeypatch.delenv(run_py.WORKERS_ENV, raising=False)
     monkeypatch.setattr(run_py.os, "cpu_count", lambda: 8)
     assert run_py.test_workers() == 2

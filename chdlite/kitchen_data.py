@@ -19,6 +19,8 @@ Field               Shape               Meaning
 from __future__ import annotations
 
 import functools
+import hashlib
+import inspect
 from dataclasses import dataclass, field
 from typing import List, Optional
 
@@ -26,8 +28,10 @@ import numpy as np
 import torch
 
 from chdlite.bits import N_BITS, to_bits
+from chdlite.cache import atomic_write, cache_dir, config_hash
+from chdlite.envs import kitchen, kitchen_demos
 from chdlite.envs import kitchen_domain as kd
-from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, check_setting
+from chdlite.envs.kitchen import N_SUBGOALS, SETTINGS, Problem, check_setting
 from chdlite.envs.kitchen_demos import Demonstration, demonstrations
 
 STATE_VALUES = kd.N_ROWS * 2 * N_BITS      # 224: one HL row
@@ -97,10 +101,58 @@ def from_demonstrations(demos: List[Demonstration], difficulty: str, task: str) 
 
 @functools.lru_cache(maxsize=4)
 def kitchen_dataset(difficulty: str, task: str, n: int, seed: int) -> KitchenData:
-    """``n`` demonstrations of one setting (problem k from ``default_rng(seed + k)``). Kept in
-    memory for the process (a planner's HL, LL and classifier train on the same ones, and 2000
-    take about ten seconds to script); treat the result as read-only."""
-    return from_demonstrations(demonstrations(difficulty, task, n, seed), difficulty, task)
+    """``n`` demonstrations of one setting (problem k from ``default_rng(seed + k)``), from
+    :func:`cached_demonstrations`. Kept in memory for the process (a planner's HL, LL and
+    classifier train on the same ones); treat the result as read-only."""
+    return from_demonstrations(cached_demonstrations(difficulty, task, n, seed), difficulty, task)
+
+
+def _script_fingerprint() -> str:
+    # the demonstrations are a function of the problem sampler, the rules and the script: a
+    # change to any of the three modules gives new file names, so no stale file is ever read
+    h = hashlib.sha256()
+    for module in (kitchen, kd, kitchen_demos):
+        h.update(inspect.getsource(module).encode("utf-8"))
+    return h.hexdigest()[:16]
+
+
+def cached_demonstrations(difficulty: str, task: str, n: int, seed: int) -> List[Demonstration]:
+    """:func:`~chdlite.envs.kitchen_demos.demonstrations`, cached on disk as
+    ``<cache_dir>/data/kitchen-<difficulty>-<task>-<hash>.npz`` (the hash covers the arguments
+    and the source of the modules that script them). The script is plain Python, and every
+    training process of ``chdlite.train_many`` would otherwise run it again for the same data."""
+    check_setting(difficulty, task)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    key = {"difficulty": difficulty, "task": task, "n": int(n), "seed": int(seed), "script": _script_fingerprint()}
+    path = cache_dir() / "data" / f"kitchen-{difficulty}-{task}-{config_hash(key)}.npz"
+    if path.exists():
+        return _load_demonstrations(path, int(n))
+    demos = demonstrations(difficulty, task, n, seed)
+    lengths = np.array([len(d) for d in demos], dtype=np.int64)
+    with atomic_write(path, binary=True) as f:
+        np.savez(f, lengths=lengths, actions=np.concatenate([d.actions for d in demos]),
+                 states=np.concatenate([d.states for d in demos]), finished=np.stack([d.finished for d in demos]),
+                 initial=np.array([d.problem.initial for d in demos]), goal=np.array([d.problem.goal for d in demos]))
+    return demos
+
+
+def _load_demonstrations(path, n: int) -> List[Demonstration]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in ("lengths", "actions", "states", "finished", "initial", "goal")}
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        raise ValueError(f"{path}: unreadable kitchen demonstration file ({e}); delete it to regenerate") from e
+    L = a["lengths"]
+    if len(L) != n or a["actions"].shape[0] != L.sum() or a["states"].shape[0] != L.sum() + n:
+        raise ValueError(f"{path}: its arrays do not hold {n} demonstrations; delete it to regenerate")
+    ends, out = np.cumsum(L), []
+    for k, (end, length) in enumerate(zip(ends, L)):
+        problem = Problem(tuple(int(v) for v in a["initial"][k]), tuple(int(v) for v in a["goal"][k]))
+        first = end - length + k                   # demonstration k has length + 1 states
+        out.append(Demonstration(problem, a["actions"][end - length:end], a["states"][first:first + length + 1],
+                                 a["finished"][k]))
+    return out
 
 
 # ----------------------------------------------------------------------------- for the diffusion planners

@@ -42,6 +42,7 @@ from chdlite.envs.kitchen_optimal import optimal_plan
 from chdlite.kitchen_eval import execute, normalized_cumulative_steps
 from chdlite.paper import KITCHEN_RESULTS
 from chdlite.records import git_state, machine_info, paired_difference, write_json_atomic
+from chdlite.workers import forked_map
 
 TRAIN_SEEDS = 100_000          # demonstrations use problem seeds below this
 VAL_SEED = 500_000
@@ -113,9 +114,10 @@ def _top(reasons, k: int = 5) -> list:
 
 
 def optimal_executions(problems: Sequence[Problem], difficulty: str) -> list:
-    """The (cached) A* plan of each problem, executed: the references of Fig. 5's normalisation."""
-    return [execute(p, np.array([kd.action_tokens(*a) for a in cached_optimal_plan(p)]), difficulty)
-            for p in problems]
+    """The (cached) A* plan of each problem, executed: the references of Fig. 5's normalisation.
+    The searches (about a second each) run in :func:`~chdlite.workers.forked_map`'s processes."""
+    plans = forked_map(lambda k: cached_optimal_plan(problems[k]), len(problems))
+    return [execute(p, np.array([kd.action_tokens(*a) for a in plan]), difficulty) for p, plan in zip(problems, plans)]
 
 
 class DiffusionOnTokens:
@@ -134,7 +136,9 @@ class DiffusionOnTokens:
         return DiffusionOnTokens(self.planner.with_options(**kw))
 
     def plan_batch(self, problems: Sequence[Problem]) -> List[np.ndarray]:
-        return [self.planner.plan(p.initial, p.goal, seed=k).actions for k, p in enumerate(problems)]
+        # problem k is planned with seed k wherever it runs, so forked processes change nothing
+        return forked_map(lambda k: self.planner.plan(problems[k].initial, problems[k].goal, seed=k).actions,
+                          len(problems))
 
 
 def guidance_options(name: str, scale: float) -> dict:

@@ -110,3 +110,38 @@ def test_kitchen_domain_bits_and_the_segment_reward(data):
         dom.decode_actions(torch.zeros(3, 8))
     with pytest.raises(ValueError, match="difficulty"):
         KitchenDomain("extreme")
+
+
+# -- the demonstrations' disk cache -------------------------------------------------------------
+def test_demonstrations_are_cached_on_disk_and_read_back_exactly(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    first = KD.cached_demonstrations("easy", "single", 5, 3)
+    files = list((tmp_path / "data").glob("kitchen-easy-single-*.npz"))
+    assert len(files) == 1
+
+    def must_not_script(*args):
+        raise AssertionError("the cached file should have been read")
+
+    monkeypatch.setattr(KD, "demonstrations", must_not_script)
+    again = KD.cached_demonstrations("easy", "single", 5, 3)
+    fresh = D.demonstrations("easy", "single", 5, 3)
+    for a, b, c in zip(first, again, fresh):
+        assert a.problem == b.problem == c.problem
+        for name in ("actions", "states", "finished"):
+            assert np.array_equal(getattr(b, name), getattr(c, name)), name
+            assert getattr(b, name).dtype == getattr(c, name).dtype, name
+    with pytest.raises(ValueError, match="do not hold 6 demonstrations"):
+        KD._load_demonstrations(files[0], 6)
+    files[0].write_bytes(b"not an npz file")
+    with pytest.raises(ValueError, match="delete it to regenerate"):
+        KD.cached_demonstrations("easy", "single", 5, 3)
+    with pytest.raises(ValueError, match="positive integer"):
+        KD.cached_demonstrations("easy", "single", 0, 3)
+
+
+def test_the_demonstration_files_name_their_arguments(tmp_path, monkeypatch):
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    KD.cached_demonstrations("easy", "single", 3, 0)
+    KD.cached_demonstrations("easy", "single", 3, 1)
+    KD.cached_demonstrations("easy", "single", 4, 0)
+    assert len(list((tmp_path / "data").glob("kitchen-easy-single-*.npz"))) == 3

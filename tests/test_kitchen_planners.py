@@ -141,3 +141,26 @@ def test_the_guidance_grid_grows_only_while_the_choice_is_at_its_top():
     assert R.grid_to_try({**top, 100.0: 3.0}) == 1000.0
     assert R.grid_to_try({**top, 100.0: 3.0, 1000.0: 4.0}) is None   # at most GRID_EXTENSIONS times
     assert R.best_scale({**top, 100.0: 2.0}) == 10.0
+
+
+def test_the_references_and_a_diffusion_planners_plans_are_the_same_in_forked_processes(tmp_path, monkeypatch):
+    """optimal_executions and DiffusionOnTokens.plan_batch spread their problems over
+    chdlite.workers.forked_map: with two processes they must give what one gives."""
+    import chdlite
+    from chdlite import configs
+    from chdlite.workers import EVAL_PROCESSES_ENV
+    from conftest import TINY_KITCHEN
+
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))
+    problems = R.test_problems("single", 3)
+    planner = R.DiffusionOnTokens(chdlite.train(configs.get("chd-kitchen-easy-single", **TINY_KITCHEN), progress=False))
+    out = {}
+    for n in ("1", "2"):
+        monkeypatch.setenv(EVAL_PROCESSES_ENV, n)
+        for f in (tmp_path / "kitchen-optimal").glob("*.json"):
+            f.unlink()                             # the searches themselves run in the children
+        out[n] = (R.optimal_executions(problems, "easy"), planner.plan_batch(problems))
+    (ref1, plans1), (ref2, plans2) = out["1"], out["2"]
+    assert [r.finished.tolist() for r in ref1] == [r.finished.tolist() for r in ref2]
+    assert all(r.completed == 10 for r in ref2)
+    assert len(plans2) == 3 and all(np.array_equal(a, b) for a, b in zip(plans1, plans2))

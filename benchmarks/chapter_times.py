@@ -16,6 +16,10 @@ added to the cache with the seconds and threads its checkpoint records, then the
 A model's seconds are its own training's; two trained side by side (``chdlite.train_many``)
 overlap, so the longest of a chapter's models, not their sum, bounds its training time.
 A benchmark, not a test: it asserts nothing, and its seconds are this machine's at this moment.
+On a shared virtual machine that moment matters (the same work can take twice as long an hour
+later), so before the first notebook and after each one it also times a fixed reference workload
+on one thread (:func:`reference_ms`: the forward and backward pass of one of the LL's
+convolutions); a notebook that ran slow on a slow host shows it in that column.
 """
 from __future__ import annotations
 
@@ -62,6 +66,28 @@ def new_models(models: Path, before: set) -> list:
     return out
 
 
+def reference_ms(repeats: int = 5, passes: int = 20) -> float:
+    """Milliseconds per pass of a fixed workload on one torch thread, the median of ``repeats``:
+    a 5-tap conv1d, 128 -> 128 channels over [32, 128, 8] (the LL U-Net's deepest block),
+    forward and backward."""
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(32, 128, 8, generator=g, requires_grad=True)
+        w = torch.randn(128, 128, 5, generator=g, requires_grad=True)
+        times = []
+        for _ in range(repeats + 1):           # the first repeat warms up and is dropped
+            t0 = time.perf_counter()
+            for _ in range(passes):
+                torch.nn.functional.conv1d(x, w, padding=2).sum().backward()
+            times.append((time.perf_counter() - t0) / passes * 1e3)
+        return sorted(times[1:])[repeats // 2]
+    finally:
+        torch.set_num_threads(threads)
+
+
 def run_notebook(path: Path, timeout: int) -> tuple:
     """Execute ``path`` in a fresh kernel, in its own folder (as nbmake does); (notebook, error)."""
     import nbformat
@@ -97,6 +123,8 @@ def main(argv=None) -> int:
     models = cache / "models"
     print(f"cache {cache} ({'given' if a.cache else 'new, cold'}); {len(notebooks)} notebooks, one at a time")
     report, failed = [], 0
+    host = [reference_ms()]
+    print(f"reference workload: {host[0]:.2f} ms per pass before the first notebook")
     for path in notebooks:
         before = set(models.glob("*.pt")) if models.is_dir() else set()
         t0 = time.perf_counter()
@@ -105,21 +133,25 @@ def main(argv=None) -> int:
         cells = cell_seconds(nb)
         trained = new_models(models, before) if models.is_dir() else []
         failed += error is not None
+        host.append(reference_ms())
         rel = path.relative_to(REPO) if path.is_relative_to(REPO) else path
-        print(f"\n{rel}: {wall:.0f} s" + (f"  FAILED ({error})" if error else ""))
+        print(f"\n{rel}: {wall:.0f} s" + (f"  FAILED ({error})" if error else "")
+              + f"  (reference workload {host[-1]:.2f} ms per pass after it)")
         for sec, i, first in sorted(cells, reverse=True)[:a.top]:
             print(f"  {sec:7.1f} s  cell {i:3d}  {first[:80]}")
         for m in trained:
             print(f"  trained {m['file']}: {m['train_seconds']:.0f} s on {m['train_threads']} thread(s)"
                   if m["train_seconds"] is not None else f"  trained {m['file']}")
         report.append({"notebook": str(rel), "seconds": wall, "error": error, "trained": trained,
+                       "reference_ms_after": host[-1],
                        "cells": [{"index": i, "seconds": sec, "first_line": first} for sec, i, first in cells]})
     total = sum(r["seconds"] for r in report)
     print(f"\ntotal {total:.0f} s; over 300 s: "
           + (", ".join(f"{r['notebook']} ({r['seconds']:.0f} s)" for r in report if r["seconds"] > 300) or "none"))
     if a.out:
         a.out.write_text(json.dumps({"cache": str(cache), "cold": a.cache is None, "cpu_count": os.cpu_count(),
-                                     "notebooks": report, "total_seconds": total}, indent=1) + "\n")
+                                     "reference_ms_before": host[0], "notebooks": report,
+                                     "total_seconds": total}, indent=1) + "\n")
         print(f"wrote {a.out}")
     return 1 if failed else 0
 

@@ -47,6 +47,17 @@ def test_reports_cells_and_the_models_a_notebook_added(tmp_path, monkeypatch):
     assert rep["cold"] is False and Path(rep["cache"]) == cache.resolve() and only["error"] is None
     assert [c["index"] for c in only["cells"]] == [0, 1] and all(c["seconds"] >= 0 for c in only["cells"])
     assert only["trained"] == [{"file": "toy-new.pt", "train_seconds": 7.5, "train_threads": 2}]
+    assert rep["reference_ms_before"] > 0 and only["reference_ms_after"] > 0
+
+
+def test_the_reference_workload_scales_with_its_passes_and_restores_the_threads():
+    import torch
+    bench = load()
+    before = torch.get_num_threads()
+    one, many = bench.reference_ms(repeats=3, passes=2), bench.reference_ms(repeats=3, passes=16)
+    assert torch.get_num_threads() == before
+    assert one > 0 and many > 0
+    assert 0.25 < many / one < 4            # milliseconds per pass (per repeat would be about 8)
 
 
 def test_a_failing_notebook_is_reported_and_fails_the_run(tmp_path, capsys):

@@ -115,7 +115,7 @@ def _top(reasons, k: int = 5) -> list:
 
 def optimal_executions(problems: Sequence[Problem], difficulty: str) -> list:
     """The (cached) A* plan of each problem, executed: the references of Fig. 5's normalisation.
-    The searches (about a second each) run in :func:`~chdlite.workers.forked_map`'s processes."""
+    The searches run in :func:`~chdlite.workers.forked_map`'s processes."""
     plans = forked_map(lambda k: cached_optimal_plan(problems[k]), len(problems))
     return [execute(p, np.array([kd.action_tokens(*a) for a in plan]), difficulty) for p, plan in zip(problems, plans)]
 

@@ -60,6 +60,8 @@ NBMAKE_TIMEOUT_S = 900  # per cell
 # 1 runs them one after the other, without xdist). One chapter at a time leaves a core idle for
 # much of its run (plans use one torch thread; of two models trained side by side one ends first).
 WORKERS_ENV = "CHDLITE_TEST_WORKERS"
+# chdlite.training reads it: intra-op torch threads of a model trained in the calling process
+TRAIN_THREADS_ENV = "CHDLITE_TRAIN_THREADS"
 
 
 class SetupError(RuntimeError):
@@ -324,13 +326,25 @@ def worker_args(n):
     return [] if n == 1 else ["-n", str(n), "--dist", "load"]
 
 
+def env_for_test_command(workers):
+    """Environment variables that `run.py test` sets where the caller has not: OpenMP threads wait
+    without spinning (a spinning thread takes a core from the other worker's process), and with
+    more than one worker a model that a kernel trains by itself gets one torch thread (every core
+    is busy running notebooks, and a two-thread team beside another busy process waits for its
+    second core)."""
+    env = {"OMP_WAIT_POLICY": "PASSIVE"}
+    if workers > 1:
+        env[TRAIN_THREADS_ENV] = "1"
+    return env
+
+
 def cmd_test(args):
     venv = setup()
     py = venv_python(venv)
     failures = []
     workers = test_workers()
-    # OpenMP threads that wait by spinning take a core from the other worker's process
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    for name, value in env_for_test_command(workers).items():
+        os.environ.setdefault(name, value)
     say("%d pytest worker%s (%s)" % (workers, "" if workers == 1 else "s", WORKERS_ENV))
 
     step("1/2 notebooks: pytest --nbmake %s" % " ".join(f + "/" for f in NBMAKE_FOLDERS))

@@ -296,3 +296,11 @@ def test_run_py_test_workers_default_to_two_and_refuse_a_bad_count(monkeypatch):
         monkeypatch.setenv(run_py.WORKERS_ENV, bad)
         with pytest.raises(run_py.SetupError, match="CHDLITE_TEST_WORKERS"):
             run_py.test_workers()
+
+
+def test_run_py_test_gives_a_lone_training_one_thread_only_beside_another_worker(monkeypatch):
+    from chdlite.training import TRAIN_THREADS_ENV
+    run_py = load_run_py()
+    assert run_py.TRAIN_THREADS_ENV == TRAIN_THREADS_ENV      # run.py cannot import chdlite
+    assert run_py.env_for_test_command(2) == {"OMP_WAIT_POLICY": "PASSIVE", TRAIN_THREADS_ENV: "1"}
+    assert run_py.env_for_test_command(1) == {"OMP_WAIT_POLICY": "PASSIVE"}

@@ -5,6 +5,7 @@
     python benchmarks/plan_latency.py --balanced      # an HL whose call costs as much as the LL's
     python benchmarks/plan_latency.py --trained       # the cached (or freshly trained) models
     python benchmarks/plan_latency.py --device cuda   # on a GPU: CHD's two calls on two CUDA streams
+    python benchmarks/plan_latency.py --out run.json  # also write every number, the commit and the machine
 
 The machinery is ``chdlite.latency`` (chapter 6 uses it too): all three planners use the same
 LL/flat network, each latency is the median of ``--plans`` plans after ``--warmup`` plans,
@@ -16,6 +17,7 @@ calls cost the same). A benchmark, not a test: it asserts nothing.
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import os
 import sys
 from pathlib import Path
@@ -24,7 +26,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from chdlite import latency  # noqa: E402
+from chdlite import latency, records  # noqa: E402
+from benchmarks.chapter_times import reference_ms  # noqa: E402
 
 
 def report(res: dict) -> None:
@@ -79,6 +82,19 @@ def report(res: dict) -> None:
               f"smaller classifier net, fewer guided levels (t_max) or n_guide_steps = 1 would cut it")
 
 
+def record(res: dict, argv, balanced=None, started=None, reference=None) -> dict:
+    """One run as JSON data: the command, the commit, the machine, the one-thread reference
+    workload's milliseconds before and after (``chapter_times.reference_ms``: how fast the host
+    was while it ran), the balanced HL's width search if any, and everything ``measure``
+    returned (rows, call costs, floors, each planner's seconds above its ideal, the turn-by-turn
+    pairs)."""
+    commit, dirty = records.git_state()
+    return {"benchmark": "plan_latency", "command": ["python", "benchmarks/plan_latency.py", *argv],
+            "commit": commit, "dirty": dirty, "machine": records.machine_info(),
+            "started": started, "finished": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "reference_ms": reference or {}, "balanced": balanced, "result": records.jsonable(res)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--maze", default="umaze", choices=["umaze", "medium", "large"])
@@ -97,6 +113,8 @@ def main(argv=None):
     ap.add_argument("--no-trace", action="store_true", help="run the denoisers eagerly (no torch.jit.trace)")
     ap.add_argument("--device", default="cpu",
                     help="cpu (default) or cuda[:n]: every planner on that device; each timed call waits for its kernels")
+    ap.add_argument("--out", type=Path, default=None, help="also write the run to this JSON file (record())")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = ap.parse_args(argv)
     if args.plans < 1:
         ap.error("--plans must be >= 1")
@@ -107,16 +125,23 @@ def main(argv=None):
     except ValueError as e:
         ap.error(f"--device: {e}")
     torch.set_num_threads(args.threads)
-    over = {"intra_op_threads": args.intra_op}
+    started = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    ref_before = reference_ms() if args.out else None
+    over, balanced = {"intra_op_threads": args.intra_op}, None
     if args.balanced:
         _, _, cfg = latency.configs_for(args.maze, args.T, args.budget)
         dim, costs, ll_c = latency.balanced_hl_dim(cfg, device=device)
         print(f"# balanced HL: width {dim} x (1, 2, 4); HL call ms by width "
               f"{ {d: round(1e3 * v, 2) for d, v in costs.items()} }, LL call {1e3 * ll_c:.2f} ms")
         over.update(hl_dim=dim, hl_dim_mults=(1, 2, 4))
+        balanced = {"hl_dim": dim, "hl_call_seconds_by_width": costs, "ll_call_seconds": ll_c}
     res = latency.measure(args.maze, args.T, args.plans, args.warmup, use_trained=args.trained,
                           budget=args.budget, trace=not args.no_trace, device=device, **over)
     report(res)
+    if args.out:
+        ref = {"before": ref_before, "after": reference_ms()}
+        records.write_json_atomic(args.out, record(res, argv, balanced, started, ref))
+        print(f"\nwrote {args.out} (reference workload {ref['before']:.2f} ms before, {ref['after']:.2f} ms after)")
     return res
 
 

@@ -1,8 +1,12 @@
 """chdlite.latency (the structure of its measurements, never a timing) and chdlite.paper."""
+from pathlib import Path
+
 import pytest
 import torch
 
-from chdlite import latency, paper
+from chdlite import latency, paper, records
+
+REPO = Path(__file__).resolve().parent.parent
 
 TINY = dict(n_subgoals=3, h=8, hl_dim=8, hl_dim_mults=(1, 2), ll_dim=8, ll_dim_mults=(1, 2), cls_dim=8,
             cls_dim_mults=(1, 2), cls_hidden=16)
@@ -143,3 +147,23 @@ def test_the_benchmark_refuses_a_device_it_does_not_have(capsys):
     with pytest.raises(SystemExit):
         bench.main(["--device", "tpu"])
     assert "--device" in capsys.readouterr().err
+
+
+def test_plan_latency_writes_every_number_it_prints_with_the_commit_and_machine(tmp_path):
+    import importlib.util
+    import json
+    spec = importlib.util.spec_from_file_location("plan_latency", REPO / "benchmarks" / "plan_latency.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    res = latency.measure("umaze", T=2, plans=2, warmup=0, **TINY)
+    data = bench.record(res, ["--T", "2"], started="2026-01-01T00:00:00+00:00", reference={"before": 1.5, "after": 2.5})
+    path = records.write_json_atomic(tmp_path / "run.json", data)
+    back = json.loads(path.read_text())
+    assert back["command"] == ["python", "benchmarks/plan_latency.py", "--T", "2"]
+    assert back["reference_ms"] == {"before": 1.5, "after": 2.5} and back["balanced"] is None
+    assert {"commit", "dirty", "machine", "started", "finished"} <= set(back)
+    assert back["result"]["floors"] == pytest.approx(res["floors"])
+    assert back["result"]["seconds"] == pytest.approx(res["seconds"])
+    for label, p in res["paired"].items():
+        assert back["result"]["paired"][label]["measured - floor"]["mean"] == pytest.approx(p["measured - floor"]["mean"])
+    assert back["result"]["configs"]["chd"]["n_diffusion_steps"] == 2

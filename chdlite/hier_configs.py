@@ -354,10 +354,10 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
 
 # The HL fields a maze's default-budget config sets on top of the shared CPU recipe. On the Large
 # maze that recipe's HL puts a subgoal inside a wall in nearly every plan; this one, the best of
-# the candidates `python -m chdlite.recipe --maze large` measured (results/recipe-default-large.json),
-# trains about 49 minutes on one thread (as recorded there, on a busy machine; the same network
-# and steps took 87 on a later host), five times the ten minutes a default-budget model is meant
-# to take, and still misses the goal in about a fifth of the validation episodes. Decaying its
+# the candidates `python -m chdlite.recipe --maze large` measured (results/recipe-default-large.json,
+# which also records what each candidate cost to train: this one several times the ten minutes a
+# default-budget model is meant to take), and still misses the goal in about a fifth of the
+# validation episodes. Decaying its
 # learning rate (hl_lr_schedule="cosine", a later row of the search) did not help, nor did a
 # longer weight average (hl_ema_decay=0.9995). Twice the demonstrations (a later row too) scored
 # 92 % on the isolation table's test episodes against this recipe's 87 %, a gain under two

@@ -58,8 +58,8 @@ def kitchen_hier(kind: str, difficulty: str, task: str, budget: str) -> HierConf
 
 
 def live(kind: str, difficulty: str = "easy", task: str = "single"):
-    """The small configs that chapter 07 and exercise 6 train live, about a minute for all three
-    planners on 2 cores: 400 demonstrations, 300 steps per component (200 for the classifiers),
+    """The small configs that chapter 07 and exercise 6 train live (chapter 7 prints how long
+    their training took): 400 demonstrations, 300 steps per component (200 for the classifiers),
     and networks of width 32 (16 for Diffuser) instead of the default's 128 / 64 / 32. Plans from
     them are much weaker than the results file's; they show the pipeline, not its numbers."""
     data = KitchenDataConfig(difficulty, task, 400)

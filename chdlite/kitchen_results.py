@@ -75,7 +75,7 @@ def training_problems(task: str, n_demos: int, data_seed: int = 0) -> set:
 
 
 def cached_optimal_plan(problem: Problem) -> List[tuple]:
-    """:func:`optimal_plan`, cached on disk by the problem (the search takes about a second)."""
+    """:func:`optimal_plan`, cached on disk by the problem (the search is the slow part of scoring)."""
     key = "-".join(map(str, problem.initial)) + "_" + "-".join(map(str, problem.goal))
     path = cache_dir() / "kitchen-optimal" / f"{key}.json"
     if path.exists():

@@ -23,7 +23,7 @@ thread counts can change the order of float sums, so the two paths may differ in
 
 Evaluation is the same case for a different reason: the episodes of one evaluation are
 independent (episode k uses its own seed for the env and the planner) and each is a chain of
-small single-threaded calls, so two processes finish them in about half the time.
+small single-threaded calls, so two processes can share them with nothing to coordinate.
 
 * :func:`forked_map` returns ``[fn(0), ..., fn(n-1)]`` computed in up to
   :func:`eval_processes` forked children (``$CHDLITE_EVAL_PROCESSES``, unset means 1: off),

@@ -63,9 +63,9 @@ class TransformerConfig:
 
     @classmethod
     def for_budget(cls, difficulty: str, task: str, budget=None) -> "TransformerConfig":
-        """``default``: 2k demonstrations, 2 layers of width 64, 2000 steps (about five minutes on
-        one CPU thread); ``full``: the paper's 10k demonstrations and a gpt2-sized depth (12 layers of
-        768 would be gpt2 itself; 6 of 256 is what we run when a GPU is lent)."""
+        """``default``: 2k demonstrations, 2 layers of width 64, 2000 steps; ``full``: the paper's
+        10k demonstrations and a gpt2-sized depth (12 layers of 768 would be gpt2 itself; 6 of 256
+        is what we run when a GPU is lent)."""
         if resolve_budget(budget) == "full":
             return cls(difficulty, task, n_demos=10000, d_model=256, n_layers=6, n_heads=8, train_steps=30000)
         return cls(difficulty, task)

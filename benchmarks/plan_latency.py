@@ -82,6 +82,10 @@ def report(res: dict) -> None:
               f"smaller classifier net, fewer guided levels (t_max) or n_guide_steps = 1 would cut it")
 
 
+def _now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
 def record(res: dict, argv, balanced=None, started=None, reference=None) -> dict:
     """One run as JSON data: the command, the commit, the machine, the one-thread reference
     workload's milliseconds before and after (``chapter_times.reference_ms``: how fast the host
@@ -91,7 +95,7 @@ def record(res: dict, argv, balanced=None, started=None, reference=None) -> dict
     commit, dirty = records.git_state()
     return {"benchmark": "plan_latency", "command": ["python", "benchmarks/plan_latency.py", *argv],
             "commit": commit, "dirty": dirty, "machine": records.machine_info(),
-            "started": started, "finished": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "started": started, "finished": _now(),
             "reference_ms": reference or {}, "balanced": balanced, "result": records.jsonable(res)}
 
 
@@ -125,7 +129,7 @@ def main(argv=None):
     except ValueError as e:
         ap.error(f"--device: {e}")
     torch.set_num_threads(args.threads)
-    started = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    started = _now()
     ref_before = reference_ms() if args.out else None
     over, balanced = {"intra_op_threads": args.intra_op}, None
     if args.balanced:

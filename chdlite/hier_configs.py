@@ -357,9 +357,8 @@ def _hier(kind: str, maze: str, budget: str) -> HierConfig:
 # the candidates `python -m chdlite.recipe --maze large` measured (results/recipe-default-large.json,
 # which also records what each candidate cost to train: this one several times the ten minutes a
 # default-budget model is meant to take), and still misses the goal in about a fifth of the
-# validation episodes. Decaying its
-# learning rate (hl_lr_schedule="cosine", a later row of the search) did not help, nor did a
-# longer weight average (hl_ema_decay=0.9995). Twice the demonstrations (a later row too) scored
+# validation episodes. Decaying its learning rate (hl_lr_schedule="cosine", a later row of the
+# search) did not help, nor did a longer weight average (hl_ema_decay=0.9995). Twice the demonstrations (a later row too) scored
 # 92 % on the isolation table's test episodes against this recipe's 87 %, a gain under two
 # standard errors, and is not registered: the validation episodes, which choose, do not single
 # it out (appendix A2), and the data would change every Large model, the flat Diffuser's included.

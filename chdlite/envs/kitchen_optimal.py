@@ -2,8 +2,9 @@
 
 Its length is the normaliser of the paper's Fig. 5 (steps per sub-task against the optimum).
 The search needs an admissible bound on the actions still needed, :func:`lower_bound`; with it,
-A* expands only states whose cost plus bound stays under the optimum. (Breadth-first search over the same space would have to hold
-every state nearer than the optimum: the rows alone allow 2 * 10^7 value combinations.)
+A* expands only states whose cost plus bound stays under the optimum. (Breadth-first search
+over the same space would have to hold every state nearer than the optimum: the rows alone
+allow 2 * 10^7 value combinations.)
 """
 from __future__ import annotations
 

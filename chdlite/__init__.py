@@ -19,6 +19,7 @@ __version__ = "0.1.0"
 
 _TRAINERS = {}
 _JOBS = {}           # kind -> training_jobs(cfg, retrain): the models a config still needs
+_PARTED_KINDS = ("bhd", "chd")   # kinds whose training_jobs also take parts=[...] (chdlite.planners.hierarchy)
 
 
 def _trainer(kind: str):
@@ -43,16 +44,30 @@ def train(cfg, retrain: bool = False, progress: bool = True):
     return _trainer(cfg.kind)(cfg, retrain=retrain, progress=progress)
 
 
-def train_many(cfgs, retrain: bool = False, progress: bool = True) -> list:
+def train_many(cfgs, retrain: bool = False, progress: bool = True, ahead=()) -> list:
     """:func:`train` of each config, in order. With ``$CHDLITE_TRAIN_PROCESSES`` above 1 the
     models they miss from the cache (a model two configs share counts once) first train side by
-    side in child processes (:mod:`chdlite.workers`); a kind without jobs trains here, in turn."""
+    side in child processes (:mod:`chdlite.workers`); a kind without jobs trains here, in turn.
+
+    ``ahead``: models a later chapter will load, trained in the same child processes so that a
+    core the ``cfgs`` leave idle does some of that chapter's work; they are not loaded or
+    returned. Each item is a config (all its models) or ``(cfg, parts)`` for a BHD / CHD config
+    (``parts`` from ``"hl"``, ``"ll"``, ``"classifier"``). They train only when child processes
+    run; otherwise they are left to the chapter that needs them."""
     from chdlite import workers
     cfgs = list(cfgs)
     jobs = {}
     for c in cfgs:
         _trainer(c.kind)
         for j in _JOBS.get(c.kind, lambda cfg, retrain: [])(c, retrain):
+            jobs.setdefault(j.path, j)
+    for item in ahead:
+        c, parts = item if isinstance(item, tuple) else (item, None)
+        _trainer(c.kind)
+        if parts is not None and c.kind not in _PARTED_KINDS:
+            raise ValueError(f"ahead: {c.name} (kind {c.kind!r}) is one model; give the config alone, without parts")
+        found = _JOBS.get(c.kind, lambda cfg, retrain: [])(c, False, **({} if parts is None else {"parts": parts}))
+        for j in found:
             jobs.setdefault(j.path, j)
     if workers.run_jobs(list(jobs.values()), progress):
         retrain = False                          # just trained: load them

@@ -59,6 +59,46 @@ def test_child_processes_train_what_the_calling_process_would(tmp_path, monkeypa
     assert "training " not in capsys.readouterr().out
 
 
+def test_models_trained_ahead_fill_the_pool_and_are_only_cached(tmp_path, monkeypatch, capsys):
+    from chdlite.training import checkpoint_path
+    chd, bhd, flat = tiny_configs()
+    monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "1")
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "one"))
+    assert len(chdlite.train_many([flat], progress=False, ahead=[(bhd, ("hl",))])) == 1
+    assert not checkpoint_path("hier-hl", bhd.key("hl")).exists()  # no child processes: nothing ahead
+
+    monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "2")
+    monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path / "two"))
+    capsys.readouterr()
+    (planner,) = chdlite.train_many([flat], progress=True, ahead=[(bhd, ("hl", "classifier"))])
+    said = capsys.readouterr().out
+    assert "training 3 models in 2 processes" in said, said
+    assert planner.cfg.name == "diffuser-umaze"
+    assert checkpoint_path("hier-hl", bhd.key("hl")).exists()
+    assert checkpoint_path("hier-classifier", bhd.classifier_key()).exists()
+    assert not checkpoint_path("bhd-ll", bhd.key("ll")).exists()
+    # the later chapter trains only what was not ahead: BHD's LL (alone, so in this process)
+    loaded = chdlite.train(bhd, progress=True)
+    assert "training " not in capsys.readouterr().out
+    assert loaded.payloads["hl"]["from_cache"] and not loaded.payloads["ll"]["from_cache"]
+    # whole configs ahead: the Diffuser is cached and CHD's LL is BHD's, so one model is missing,
+    # and one job alone is left to the chapter that loads it
+    chdlite.train_many([], ahead=[chd, flat], progress=True)
+    assert "training " not in capsys.readouterr().out
+    assert not checkpoint_path("hier-classifier", chd.classifier_key()).exists()
+
+
+def test_parts_ahead_are_checked():
+    chd, bhd, flat = tiny_configs()
+    with pytest.raises(ValueError, match=r"has no part\(s\) \['decoder'\]; its parts are \['ll', 'hl', 'classifier'\]"):
+        chdlite.train_many([], ahead=[(bhd, ("hl", "decoder"))])
+    with pytest.raises(ValueError, match="is one model; give the config alone"):
+        chdlite.train_many([], ahead=[(flat, ("hl",))])
+    none = configs.get("chd-umaze", classifier="none", **TINY_HIER)
+    with pytest.raises(ValueError, match=r"classifier='none'"):
+        chdlite.train_many([], ahead=[(none, ("classifier",))])
+
+
 def test_a_failed_child_names_its_job_and_shows_its_log(tmp_path, monkeypatch):
     monkeypatch.setenv(workers.TRAIN_PROCESSES_ENV, "2")
     monkeypatch.setenv("CHDLITE_CACHE", str(tmp_path))

@@ -162,14 +162,22 @@ def _train_component(cfg: HierConfig, component: str, retrain: bool) -> None:
         train_classifier(cfg, retrain=retrain)
 
 
-def training_jobs(cfg: HierConfig, retrain: bool = False) -> list:
+def training_jobs(cfg: HierConfig, retrain: bool = False, parts=None) -> list:
     """The components of ``cfg`` that are not in the cache yet (all of them with ``retrain``), as
     :class:`~chdlite.workers.Job` s, the LL first: its segments make it the slowest to train, so
-    it starts first when there are more jobs than processes."""
-    parts = [("ll", _ll_kind(cfg), cfg.key("ll")), ("hl", "hier-hl", cfg.key("hl"))]
+    it starts first when there are more jobs than processes. ``parts``: only these of ``"ll"``,
+    ``"hl"``, ``"classifier"`` (the config's own classifier); None means all of them."""
+    known = ("ll", "hl") + (("classifier",) if cfg.classifier_key() is not None else ())
+    if parts is not None:
+        unknown = [p for p in parts if p not in known]
+        if unknown or not parts:
+            raise ValueError(f"{cfg.name} has no part(s) {unknown or list(parts)}; its parts are {list(known)}"
+                             + ("" if cfg.classifier_key() is not None else " (classifier='none')"))
+    comps = [("ll", _ll_kind(cfg), cfg.key("ll")), ("hl", "hier-hl", cfg.key("hl"))]
     if cfg.classifier_key() is not None:
-        parts.append((f"classifier-{cfg.classifier}", "hier-classifier", cfg.classifier_key()))
-    return [job for name, kind, key in parts
+        comps.append((f"classifier-{cfg.classifier}", "hier-classifier", cfg.classifier_key()))
+    chosen = [c for part, c in zip(known, comps) if parts is None or part in parts]
+    return [job for name, kind, key in chosen
             for job in missing(f"{cfg.name} {name}", checkpoint_path(kind, key),
                                partial(_train_component, cfg, name, retrain), partial(hier_data, cfg), retrain)]
 

@@ -70,12 +70,12 @@ def report(res: dict) -> None:
         for label, a, b in (("unguided", "chd0", "bhd0"), ("guided", "chd", "bhd")):
             m, fc = s[a] / s[b], f[f"{label}, contended"]
             print(f"CHD/BHD {label:9s} measured {m:.3f}   contended floor {fc:.3f}   measured - floor {m - fc:+.3f}")
-    print(f"\n# the same, turn by turn over the {res['plans']} turns (mean ± s.e.): each turn's CHD/BHD ratio against "
-          f"the floor of the calls timed right after it (chdlite.latency.paired_floors)")
+    print(f"\n# the same, turn by turn over the {res['plans']} turns (mean ± s.e., and the median turn): each turn's "
+          f"CHD/BHD ratio against the floor of the calls timed right after it (chdlite.latency.paired_floors)")
     for label, p in res["paired"].items():
         m, fl, d = p["measured"], p["floor"], p["measured - floor"]
         print(f"CHD/BHD {label:20s} measured {m['mean']:.3f} ± {m['se']:.3f}   floor {fl['mean']:.3f} ± {fl['se']:.3f}   "
-              f"measured - floor {d['mean']:+.3f} ± {d['se']:.3f}")
+              f"measured - floor {d['mean']:+.3f} ± {d['se']:.3f} (median turn {d['median']:+.3f})")
     seg, hlc = res["costs"]["segment classifier grad"], res["costs"]["HL classifier grad"]
     if seg > max(hl_c, ll_c) / 2:
         print(f"# the segment classifier's gradient ({1e3 * seg:.2f} ms) is a large part of a guided round: a "

@@ -213,9 +213,11 @@ def ll_call_cost(cfg, n: int = 50, device="cpu") -> float:
         return _median_call(lambda: traced(*ex), n, device)
 
 
-def balanced_hl_dim(cfg, dims=(32, 48, 64, 72, 80, 88, 96, 112, 128, 160), mults=(1, 2, 4), device="cpu"):
+def balanced_hl_dim(cfg, dims=tuple(range(32, 161, 8)), mults=(1, 2, 4), device="cpu"):
     """The HL width (with ``mults``) whose call cost is closest to the LL call's on ``device``;
-    returns (dim, {dim: HL seconds}, LL seconds). Stops early once a width costs more than the LL."""
+    returns (dim, {dim: HL seconds}, LL seconds). Stops early once a width costs more than the LL.
+    The default widths step by 8 (GroupNorm's 8 groups divide each): on a fast host the LL call
+    costs as much as a narrow HL, and a coarser grid there leaves the HL far from it."""
     ll_c = ll_call_cost(cfg, device=device)
     costs = {}
     for d in dims:
@@ -283,8 +285,10 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     ``rows`` [(name, key, seconds, rounds, classifier_calls)], ``seconds`` {key: s},
     ``costs`` (one call of each network), ``floor`` (the ideal-overlap CHD/BHD ratio of two
     equal-length chains, (T+1) max(c_HL, c_LL) / (T (c_HL + c_LL))), ``floors`` (the exact
-    ideal ratios, unguided and guided, of :func:`floors`) and ``overheads`` (each planner's
-    measured seconds above its own ideal, :func:`overheads`)."""
+    ideal ratios, unguided and guided, of :func:`floors`), ``overheads`` (each planner's
+    measured seconds above its own ideal, :func:`overheads`), ``paired`` (:func:`paired_floors`)
+    and ``turns``, the raw timings behind it: ``{"seconds": {key: [s] * plans}, "costs":
+    [{call: s}] * plans}``, each turn's calls the median of the 5 timed right after it."""
     if plans < 1:
         raise ValueError(f"plans must be >= 1, got {plans}")
     device = check_device(device)
@@ -321,6 +325,7 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
     seconds = {key: sec for key, (sec, _) in timed.items()}
     costs = {k: statistics.median(x for turn in turn_costs for x in turn[k]) for k in calls}
     hl_c, ll_c = costs["HL call"], costs["LL call (CHD)"]
+    per_turn_costs = [{k: statistics.median(v) for k, v in turn.items()} for turn in turn_costs]
     return {"maze": maze, "T": T, "plans": plans, "configs": {"flat": cfg_flat, "bhd": cfg_bhd, "chd": cfg_chd},
             "rows": [(name, key, timed[key][0], timed[key][1].get("rounds", T), timed[key][1].get("classifier_calls", 0))
                      for name, _, key in rows],
@@ -329,8 +334,8 @@ def measure(maze: str = "umaze", T: int = 32, plans: int = 20, warmup: int = 3, 
             "device": str(device),
             "floors": floors(cfg_chd, costs),
             "overheads": overheads(cfg_chd, costs, seconds),
-            "paired": paired_floors(cfg_chd, turn_seconds,
-                                    [{k: statistics.median(v) for k, v in turn.items()} for turn in turn_costs])}
+            "paired": paired_floors(cfg_chd, turn_seconds, per_turn_costs),
+            "turns": {"seconds": turn_seconds, "costs": per_turn_costs}}
 
 
 def floors(cfg_chd, costs: dict) -> dict:
@@ -369,10 +374,12 @@ def paired_floors(cfg_chd, turn_seconds: dict, turn_costs: list) -> dict:
 
 
 def _mean_se(x) -> dict:
-    """{"mean", "se", "n"} of the samples x (se 0 for a single sample)."""
+    """{"mean", "se", "median", "n"} of the samples x (se 0 for a single sample). The median is
+    there because a turn on which the shared host stalls one plan moves the mean of the turns'
+    ratios far more than their median."""
     x = np.asarray(x, dtype=np.float64)
     return {"mean": float(x.mean()), "se": float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0,
-            "n": int(x.size)}
+            "median": float(np.median(x)), "n": int(x.size)}
 
 
 def overheads(cfg_chd, costs: dict, seconds: dict) -> dict:

@@ -110,6 +110,11 @@ def test_paired_floors_compare_each_turn_with_the_calls_timed_beside_it():
     assert u["floor"]["mean"] == pytest.approx(f["unguided"]) and u["floor"]["se"] == pytest.approx(0.0, abs=1e-12)
     assert u["measured - floor"]["mean"] == pytest.approx(0.9 - f["unguided"])
     assert u["measured - floor"]["se"] == pytest.approx(0.1)       # turns 0.8 and 1.0: sd 0.141 / sqrt(2)
+    assert u["measured"]["median"] == pytest.approx(0.9)
+    # three turns, one stalled: the median keeps to the two others, the mean moves with it
+    three = latency.paired_floors(cfg, {"chd0": [0.6, 0.6, 3.0], "bhd0": [1.0, 1.0, 1.0]}, [costs] * 3)
+    d = three["unguided"]["measured - floor"]
+    assert d["median"] == pytest.approx(0.6 - f["unguided"]) and d["mean"] == pytest.approx(1.4 - f["unguided"])
     g = res["guided"]["measured - floor"]
     assert g["mean"] == pytest.approx((0.9 + 1.25) / 2 - f["guided"])
     # only the rows that were timed are compared
@@ -122,6 +127,11 @@ def test_measure_pairs_every_turn_with_its_own_calls():
         p = res["paired"][label]
         assert p["measured"]["n"] == p["floor"]["n"] == 3
         assert p["measured - floor"]["mean"] == pytest.approx(p["measured"]["mean"] - p["floor"]["mean"])
+    # the raw turns are kept, and the paired comparison is what they give
+    turns = res["turns"]
+    assert len(turns["costs"]) == 3 and all(len(v) == 3 for v in turns["seconds"].values())
+    again = latency.paired_floors(res["configs"]["chd"], turns["seconds"], turns["costs"])
+    assert again["guided"]["measured - floor"]["mean"] == pytest.approx(res["paired"]["guided"]["measured - floor"]["mean"])
 
 
 def test_the_device_is_checked_and_recorded():
@@ -167,3 +177,4 @@ def test_plan_latency_writes_every_number_it_prints_with_the_commit_and_machine(
     for label, p in res["paired"].items():
         assert back["result"]["paired"][label]["measured - floor"]["mean"] == pytest.approx(p["measured - floor"]["mean"])
     assert back["result"]["configs"]["chd"]["n_diffusion_steps"] == 2
+    assert back["result"]["turns"]["seconds"]["chd"] == pytest.approx(res["turns"]["seconds"]["chd"])

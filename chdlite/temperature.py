@@ -22,6 +22,7 @@ The procedure is the one A2.4 uses for BHD's classifier scale, with alpha as a s
 
     python -m chdlite.temperature --maze large --val-episodes 100 --test-episodes 200
     python -m chdlite.temperature --maze medium --kind chd --ll hl_x0
+    python -m chdlite.temperature --maze large --recipe NAME --out FILE   # a chdlite.recipe candidate's BHD
 
 writes ``results/temperature-<budget>-<maze>.json`` (CHD: ``temperature-chd-<ll>-<budget>-<maze>.json``);
 :func:`load` reads it, :func:`table` prints it, :func:`versus` pairs two planners' records (CHD's
@@ -45,6 +46,7 @@ from chdlite.envs.maps import get_layout
 from chdlite.evaluation import evaluate
 from chdlite.isolation import BHD_GRID, LLS, chd_grid, choose
 from chdlite.mechanisms import VAL_SEED, check_seed_split, d4rl_scores
+from chdlite import recipe as recipe_lib
 from chdlite.recipe import plans_with_subgoal_in_wall
 from chdlite.records import REPO_ROOT, git_state, jsonable, machine_info, paired_difference, write_json_atomic
 from chdlite.workers import eval_processes
@@ -66,14 +68,30 @@ def grid(alphas: Sequence[float] = ALPHAS, base_grid=BHD_GRID) -> tuple:
 KINDS = ("bhd", "chd")
 
 
-def planner_and_grid(maze: str, kind: str = "bhd", ll: str = "hl_x0", budget: str = "default", progress: bool = False):
+def bhd_config(maze: str, budget: str = "default", recipe: Optional[str] = None):
+    """The registered ``bhd-<maze>`` config, or with ``recipe`` the BHD of that row of
+    ``recipe.CANDIDATES`` (``recipe.candidate_config``); an unknown name is refused."""
+    if recipe is None:
+        return chdlite.configs.get(f"bhd-{maze}", budget)
+    rows = dict(recipe_lib.CANDIDATES)
+    if recipe not in rows:
+        raise ValueError(f"unknown recipe {recipe!r}; choose one of chdlite.recipe.CANDIDATES: {sorted(rows)}")
+    return recipe_lib.candidate_config(maze, rows[recipe], budget)
+
+
+def planner_and_grid(maze: str, kind: str = "bhd", ll: str = "hl_x0", budget: str = "default", progress: bool = False,
+                     recipe: Optional[str] = None):
     """(the planner the isolation table scores for ``kind`` on ``maze``, trained if not cached;
     its own validation grid). BHD: ``bhd-<maze>`` and ``BHD_GRID``; CHD: ``chd-<maze>`` with the
-    LL ``ll`` of ``isolation.LLS`` and the segment classifier, and ``chd_grid(ll)``."""
+    LL ``ll`` of ``isolation.LLS`` and the segment classifier, and ``chd_grid(ll)``. ``recipe``
+    (BHD only): the name of a row of ``recipe.CANDIDATES``, whose BHD replaces the registered one
+    (``recipe.candidate_config``)."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if recipe is not None and kind != "bhd":
+        raise ValueError(f"recipe names a BHD candidate of chdlite.recipe; kind {kind!r} has none")
     if kind == "bhd":
-        return chdlite.train(chdlite.configs.get(f"bhd-{maze}", budget), progress=progress), BHD_GRID
+        return chdlite.train(bhd_config(maze, budget, recipe), progress=progress), BHD_GRID
     grid_ = chd_grid(ll)                                  # refuses an unknown LL by name
     cfg = chdlite.configs.get(f"chd-{maze}", budget, **LLS[ll]["model"])
     return chdlite.train(dataclasses.replace(cfg, classifier="segment"), progress=progress), grid_
@@ -89,17 +107,18 @@ def _summary(scores, layout) -> dict:
 def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL_SEED, test_seed: int = 0,
         alphas: Sequence[float] = ALPHAS, kind: str = "bhd", ll: str = "hl_x0", budget: str = "default",
         fixed: Optional[dict] = None, out: Optional[Path] = None, command: str = "",
-        progress: bool = False) -> dict:
+        progress: bool = False, recipe: Optional[str] = None) -> dict:
     """Steps 1-3 of the module docstring for the isolation table's ``kind`` planner on ``maze``
     (:func:`planner_and_grid`). ``fixed``: sampling fields set for every setting, recorded (e.g.
     ``{"parallel": "serial"}`` keeps CHD's rounds on one core: the same plans up to float
     rounding). The record keeps every validation setting's per-episode scores and both test
-    evaluations, with the paired differences chosen - baseline."""
+    evaluations, with the paired differences chosen - baseline. ``recipe``: a BHD candidate of
+    ``chdlite.recipe`` in place of the registered BHD (:func:`planner_and_grid`), recorded."""
     check_seed_split(test_seed, test_episodes, val_seed, val_episodes)
     fixed = dict(fixed or {})
     if "hl_noise_scale" in fixed:
         raise ValueError("hl_noise_scale is the grid's axis; give it in alphas, not in fixed")
-    planner, base_grid = planner_and_grid(maze, kind, ll, budget, progress)
+    planner, base_grid = planner_and_grid(maze, kind, ll, budget, progress, recipe)
     planner = planner.with_options(**fixed)            # refuses a field that is not a sampling field
     settings = grid(alphas, base_grid)
     cfg = planner.cfg
@@ -107,7 +126,7 @@ def run(maze: str, *, val_episodes: int, test_episodes: int, val_seed: int = VAL
     t0 = time.perf_counter()
     commit, dirty = git_state()
     res = {"maze": maze, "budget": budget, "kind": kind, "ll": ll if kind == "chd" else None,
-           "config": cfg.name, "fixed": fixed, "commit": commit, "dirty": dirty, "eval_processes": eval_processes(),
+           "config": cfg.name, "recipe": recipe, "fixed": fixed, "commit": commit, "dirty": dirty, "eval_processes": eval_processes(),
            "machine": machine_info(), "command": command, "alphas": [float(a) for a in alphas],
            "grid": list(settings), "val_seed": val_seed, "val_episodes": val_episodes,
            "test_seed": test_seed, "test_episodes": test_episodes, "validation": [], "test": {}}
@@ -227,14 +246,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--kind", default="bhd", choices=KINDS)
     ap.add_argument("--ll", default="hl_x0", choices=sorted(LLS), help="CHD's LL (isolation.LLS)")
     ap.add_argument("--serial", action="store_true", help="CHD's rounds on one core (parallel='serial')")
+    ap.add_argument("--recipe", default=None, metavar="NAME",
+                    help="BHD only: a candidate of chdlite.recipe.CANDIDATES in place of the registered BHD (needs --out)")
     ap.add_argument("--out", default=None, help="default: results/" + record_name("<maze>", "<budget>"))
     ap.add_argument("--progress", action="store_true")
     args = ap.parse_args(argv)
+    if args.recipe is not None and args.out is None:
+        ap.error("--recipe needs --out: the default file name holds the registered BHD's record")
     out = Path(args.out) if args.out else REPO_ROOT / "results" / record_name(args.maze, args.budget,
                                                                                  args.kind, args.ll)
     res = run(args.maze, val_episodes=args.val_episodes, test_episodes=args.test_episodes, alphas=args.alphas,
               kind=args.kind, ll=args.ll, budget=args.budget, fixed={"parallel": "serial"} if args.serial else None, out=out, command="python -m chdlite.temperature " + " ".join(sys.argv[1:] if argv is None else argv),
-              progress=args.progress)
+              progress=args.progress, recipe=args.recipe)
     print(table(res))
     print(f"wrote {out}")
     return 0

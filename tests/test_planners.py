@@ -134,6 +134,15 @@ def test_hl_noise_scale_scales_only_the_hl_draws_and_zero_makes_the_subgoals_see
     with pytest.raises(ValueError, match="the grid's axis"):
         temperature.run("umaze", val_episodes=1, test_episodes=1, fixed={"hl_noise_scale": 0.5})
     assert temperature.record_name("large") == "temperature-default-large.json"
+    # a recipe candidate's BHD in place of the registered one: only the fields its row names change
+    name = "HL: width 64, lr 3e-3, batch 256, 12000 steps; 400k demonstration steps"
+    cand, reg = temperature.bhd_config("large", recipe=name), temperature.bhd_config("large")
+    assert cand.data.n_steps == 400_000 and reg.data.n_steps == 200_000
+    assert dataclasses.replace(cand, data=reg.data) == reg
+    with pytest.raises(ValueError, match="unknown recipe"):
+        temperature.bhd_config("large", recipe="no such candidate")
+    with pytest.raises(ValueError, match="recipe names a BHD candidate"):
+        temperature.planner_and_grid("large", kind="chd", recipe=name)
     assert temperature.record_name("medium", kind="chd", ll="hl_x0") == "temperature-chd-hl_x0-default-medium.json"
 
 

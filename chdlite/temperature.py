@@ -201,7 +201,13 @@ def record_name(maze: str, budget: str = "default", kind: str = "bhd", ll: str =
 def load(maze: str, budget: str = "default", folder: Optional[Path] = None, kind: str = "bhd",
          ll: str = "hl_x0") -> Optional[dict]:
     """The committed record of a maze, or None. A record the command did not finish is refused."""
-    path = (Path(folder) if folder is not None else REPO_ROOT / "results") / record_name(maze, budget, kind, ll)
+    return load_file((Path(folder) if folder is not None else REPO_ROOT / "results") / record_name(maze, budget, kind, ll))
+
+
+def load_file(path) -> Optional[dict]:
+    """The record at ``path`` (e.g. a ``--recipe`` run's ``--out``), or None where there is none;
+    a record the command did not finish is refused."""
+    path = Path(path)
     if not path.exists():
         return None
     res = json.loads(path.read_text())

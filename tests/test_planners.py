@@ -146,6 +146,18 @@ def test_hl_noise_scale_scales_only_the_hl_draws_and_zero_makes_the_subgoals_see
     assert temperature.record_name("medium", kind="chd", ll="hl_x0") == "temperature-chd-hl_x0-default-medium.json"
 
 
+def test_temperature_records_load_by_path_and_partial_runs_are_refused(tmp_path):
+    from chdlite import temperature
+    import json
+    assert temperature.load_file(tmp_path / "none.json") is None
+    (tmp_path / "partial.json").write_text(json.dumps({"maze": "large", "validation": []}))
+    with pytest.raises(ValueError, match="partial run"):
+        temperature.load_file(tmp_path / "partial.json")
+    (tmp_path / "done.json").write_text(json.dumps({"maze": "large", "complete": True}))
+    assert temperature.load_file(tmp_path / "done.json")["maze"] == "large"
+    assert temperature.load("large", folder=tmp_path) is None          # not the default file name
+
+
 def test_temperature_versus_pairs_two_records_on_the_same_episodes():
     from chdlite import temperature
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -262,7 +263,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     out = Path(args.out) if args.out else REPO_ROOT / "results" / record_name(args.maze, args.budget,
                                                                                  args.kind, args.ll)
     res = run(args.maze, val_episodes=args.val_episodes, test_episodes=args.test_episodes, alphas=args.alphas,
-              kind=args.kind, ll=args.ll, budget=args.budget, fixed={"parallel": "serial"} if args.serial else None, out=out, command="python -m chdlite.temperature " + " ".join(sys.argv[1:] if argv is None else argv),
+              kind=args.kind, ll=args.ll, budget=args.budget, fixed={"parallel": "serial"} if args.serial else None, out=out, command="python -m chdlite.temperature " + shlex.join(sys.argv[1:] if argv is None else argv),
               progress=args.progress, recipe=args.recipe)
     print(table(res))
     print(f"wrote {out}")

@@ -176,15 +176,12 @@ def run(maze: str, candidate: str, *, split: str, episodes: int, n: int, out: Op
     """Train (or load) the recipe candidate named ``candidate`` and score ``n`` plans per episode
     on the ``split`` episodes ("val": seeds ``VAL_SEED``.., "test": seeds 0.., the isolation
     table's test episodes)."""
-    names = [c[0] for c in recipe.CANDIDATES]
-    if candidate not in names:
-        raise ValueError(f"no recipe candidate named {candidate!r}; the candidates are {names}")
+    cfg = recipe.named_config(maze, candidate)          # refuses an unknown name
     if split not in ("val", "test"):
         raise ValueError(f"split must be 'val' or 'test', got {split!r}")
     seed = VAL_SEED if split == "val" else 0
     if split == "test":                 # test seeds 0..episodes-1 must stay below the validation seeds
         check_seed_split(0, episodes, VAL_SEED, 1)
-    cfg = recipe.candidate_config(maze, dict(recipe.CANDIDATES)[candidate])
     planner = chdlite.train(cfg, progress=progress)
     commit, dirty = git_state()
     t0 = time.perf_counter()

@@ -138,10 +138,7 @@ def run(maze: str, *, candidate: Optional[str] = None, slacks: Sequence[float] =
     if candidate is None:
         cfg = chdlite.configs.get(f"bhd-{maze}", budget, **(overrides or {}))
     else:
-        names = dict(recipe.CANDIDATES)
-        if candidate not in names:
-            raise ValueError(f"candidate must be a name of recipe.CANDIDATES, got {candidate!r}")
-        cfg = recipe.candidate_config(maze, names[candidate], budget, **(overrides or {}))
+        cfg = recipe.named_config(maze, candidate, budget, **(overrides or {}))
     fixed = chdlite.train(cfg, progress=progress).with_options(classifier="none")
     layout = get_layout(maze)
     cells = [c for c in layout.free_cells if c != tuple(GOAL_CELLS[maze])]

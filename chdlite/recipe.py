@@ -159,6 +159,16 @@ def candidate_config(maze: str, model: dict, budget: str = "default", **override
     return chdlite.configs.get(f"bhd-{maze}", budget, **{**starting_point(maze, budget), **model, **overrides})
 
 
+def named_config(maze: str, name: str, budget: str = "default", **overrides):
+    """:func:`candidate_config` of the :data:`CANDIDATES` row called ``name``; an unknown name is
+    refused with the list of names (the commands that take a candidate by name all come here)."""
+    rows = dict(CANDIDATES)
+    if name not in rows:
+        raise ValueError(f"no recipe candidate named {name!r} (an unknown recipe); choose one of "
+                         f"chdlite.recipe.CANDIDATES: {sorted(rows)}")
+    return candidate_config(maze, rows[name], budget, **overrides)
+
+
 def plans_with_subgoal_in_wall(coh) -> float:
     """Share of plans (rows of ``coherence.scores_coherence``) with an inner subgoal in a wall."""
     return float(np.mean([(r["subgoals_in_walls"] or 0) > 0 for r in coh]))

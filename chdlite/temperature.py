@@ -71,13 +71,10 @@ KINDS = ("bhd", "chd")
 
 def bhd_config(maze: str, budget: str = "default", recipe: Optional[str] = None):
     """The registered ``bhd-<maze>`` config, or with ``recipe`` the BHD of that row of
-    ``recipe.CANDIDATES`` (``recipe.candidate_config``); an unknown name is refused."""
+    ``recipe.CANDIDATES`` (``recipe.named_config``, which refuses an unknown name)."""
     if recipe is None:
         return chdlite.configs.get(f"bhd-{maze}", budget)
-    rows = dict(recipe_lib.CANDIDATES)
-    if recipe not in rows:
-        raise ValueError(f"unknown recipe {recipe!r}; choose one of chdlite.recipe.CANDIDATES: {sorted(rows)}")
-    return recipe_lib.candidate_config(maze, rows[recipe], budget)
+    return recipe_lib.named_config(maze, recipe, budget)
 
 
 def planner_and_grid(maze: str, kind: str = "bhd", ll: str = "hl_x0", budget: str = "default", progress: bool = False,
